@@ -20,6 +20,7 @@ import math
 
 import torch
 
+from mepfrnn.filters.fine_grid import FineGrid, cached_table, geometry_key, subdivisions_for
 from mepfrnn.geometry import WorldTensors
 
 #: Largest number of fine cells; big worlds get fewer subdivisions.
@@ -34,25 +35,18 @@ MAX_NETWORK_CANDIDATES = 32
 DIRECT_MAX = 512
 
 
-class BeaconGrid:
+class BeaconGrid(FineGrid):
     """Candidate-beacon tables of one world for k-nearest queries (see module docstring)."""
 
     def __init__(self, tensors: WorldTensors, k: int, subdivisions: int | None = None) -> None:
         if k > tensors.beacons.shape[0]:
             raise ValueError(f"k = {k} exceeds the {tensors.beacons.shape[0]} beacons")
-        area = tensors.width * tensors.height
         if subdivisions is None:
-            fits = int(math.sqrt(MAX_CELLS / area))
-            subdivisions = max(1, min(DEFAULT_SUBDIVISIONS, fits))
+            subdivisions = subdivisions_for(tensors, MAX_CELLS, DEFAULT_SUBDIVISIONS)
+        super().__init__(tensors, subdivisions)
         self.k = k
-        self.n = subdivisions
-        self.width, self.height = tensors.width, tensors.height
-        self.nx = tensors.width * subdivisions + 2
-        self.ny = tensors.height * subdivisions + 2
-        self.num_cells = self.nx * self.ny
-
-        tables = _tables(tensors, k, subdivisions)
-        self.cand_x, self.cand_y, self.free_cell, self.log_free = tables
+        key = ("candidates", k, subdivisions, *geometry_key(tensors))
+        self.cand_x, self.cand_y = cached_table(key, lambda: _tables(tensors, k, self))
         self.num_candidates = self.cand_x.shape[0]
         self._rows_x, self._rows_y = list(self.cand_x), list(self.cand_y)
         self.beacon_x = tensors.beacons[:, 0].float().contiguous()
@@ -60,30 +54,6 @@ class BeaconGrid:
         self._work: dict[tuple[int, ...], _Workspace] = {}
 
     # --- lookups ----------------------------------------------------------------------------
-
-    def cell_index(
-        self, x: torch.Tensor, y: torch.Tensor, out: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """Flat fine-cell index (long, same shape as x) of each position; outside -> margin."""
-        ws = self._workspace(x.shape, x.device)
-        cx, cy = ws.cell_x, ws.cell_y
-        torch.mul(x, float(self.n), out=ws.scratch).add_(1.0)
-        cx.copy_(ws.scratch)  # truncation; clamping below makes it a floor for in-world points
-        torch.mul(y, float(self.n), out=ws.scratch).add_(1.0)
-        cy.copy_(ws.scratch)
-        cx.clamp_(0, self.nx - 1)
-        cy.clamp_(0, self.ny - 1)
-        out = ws.cell if out is None else out
-        return torch.add(cx, cy, alpha=self.nx, out=out)
-
-    def cell_index_xy(self, xy: torch.Tensor) -> torch.Tensor:
-        """:meth:`cell_index` of positions stacked as (2, ...) (fewer ops)."""
-        ws = self._workspace(xy.shape[1:], xy.device)
-        cxy = ws.cell_xy
-        cxy.copy_(torch.mul(xy, float(self.n), out=ws.scratch2).add_(1.0))
-        cxy[0].clamp_(0, self.nx - 1)
-        cxy[1].clamp_(0, self.ny - 1)
-        return torch.add(cxy[0], cxy[1], alpha=self.nx, out=ws.cell)
 
     def nearest(
         self, x: torch.Tensor, y: torch.Tensor, cell: torch.Tensor, with_beacons: bool = False
@@ -199,13 +169,7 @@ class _Workspace:
         self.bx_rows, self.by_rows, self.d2_rows = list(self.bx), list(self.by), list(self.d2)
         self.bx_flat = [row.view(-1) for row in self.bx_rows]
         self.by_flat = [row.view(-1) for row in self.by_rows]
-        self.scratch2 = torch.empty((2, *shape), device=device)
-        self.cell_xy = torch.empty((2, *shape), dtype=torch.long, device=device)
         self.swap = torch.empty(shape, device=device)
-        self.scratch = torch.empty(shape, device=device)
-        self.cell_x = torch.empty(shape, dtype=torch.long, device=device)
-        self.cell_y = torch.empty(shape, dtype=torch.long, device=device)
-        self.cell = torch.empty(shape, dtype=torch.long, device=device)
         self.slot = torch.empty((k, *shape), dtype=torch.long, device=device)
         self.dist = torch.empty((k, *shape), device=device)
         self.sel_x = torch.empty((k, *shape), device=device)
@@ -231,37 +195,13 @@ def _insert(
     return spare
 
 
-_TABLES: dict[tuple[object, ...], tuple[torch.Tensor, ...]] = {}
-
-
-def _tables(tensors: WorldTensors, k: int, n: int) -> tuple[torch.Tensor, ...]:
-    """Candidate coordinates (C, cells) x and y, free mask and log-free of the fine cells,
-    cached per world geometry, k, subdivisions and device (building takes up to a second)."""
-    key = (
-        tensors.width,
-        tensors.height,
-        tensors.blocked.cpu().numpy().tobytes(),
-        tensors.beacons.cpu().numpy().tobytes(),
-        k,
-        n,
-        str(tensors.device),
-    )
-    if key not in _TABLES:
-        nx, ny = tensors.width * n + 2, tensors.height * n + 2
-        candidates = _candidates(tensors.beacons.double().cpu(), k, n, nx, ny)
-        beacons = torch.cat([tensors.beacons.float().cpu(), torch.full((1, 2), -FAR)])
-        cand_x = beacons[candidates, 0].contiguous()
-        cand_y = beacons[candidates, 1].contiguous()
-        blocked = torch.ones(ny, nx, dtype=torch.bool)
-        fine = tensors.blocked.cpu().repeat_interleave(n, 0).repeat_interleave(n, 1)
-        blocked[1:-1, 1:-1] = fine
-        free = (~blocked).reshape(-1)
-        log_free = torch.where(free, 0.0, -math.inf)
-        if len(_TABLES) >= 16:
-            _TABLES.clear()
-        device = tensors.device
-        _TABLES[key] = tuple(t.to(device) for t in (cand_x, cand_y, free, log_free))
-    return _TABLES[key]
+def _tables(tensors: WorldTensors, k: int, grid: FineGrid) -> tuple[torch.Tensor, torch.Tensor]:
+    """Candidate coordinates x and y, each (C, cells), padded with far-away beacons."""
+    candidates = _candidates(tensors.beacons.double().cpu(), k, grid.n, grid.nx, grid.ny)
+    beacons = torch.cat([tensors.beacons.float().cpu(), torch.full((1, 2), -FAR)])
+    cand_x = beacons[candidates, 0].contiguous()
+    cand_y = beacons[candidates, 1].contiguous()
+    return cand_x.to(tensors.device), cand_y.to(tensors.device)
 
 
 def _candidates(beacons: torch.Tensor, k: int, n: int, nx: int, ny: int) -> torch.Tensor:

@@ -32,6 +32,7 @@ import math
 import torch
 from pydantic import Field
 
+from mepfrnn.filters.beacon_grid import BeaconGrid
 from mepfrnn.filters.particles import ParticleConfig, ParticleFilterBase, motion_heading, wrap_
 from mepfrnn.filters.registry import register_filter
 from mepfrnn.simulate import SimConfig
@@ -62,6 +63,7 @@ class MultiparticleKalmanFilter(ParticleFilterBase):
 
     kind = "mkf"
     state_rows = 9
+    grid: BeaconGrid
 
     def __init__(
         self,
@@ -84,6 +86,9 @@ class MultiparticleKalmanFilter(ParticleFilterBase):
         return torch.stack(rows, -2)
 
     # --- steps ------------------------------------------------------------------------------
+
+    def _build_grid(self) -> BeaconGrid:
+        return BeaconGrid(self.tensors, self.sim.num_beacons)  # the EKF needs the beacons
 
     def _allocate(self, batch_size: int) -> None:
         self._noise = torch.empty(3, batch_size, self.num_particles, device=self.device)

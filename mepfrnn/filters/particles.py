@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters.base import Filter
-from mepfrnn.filters.beacon_grid import BeaconGrid
+from mepfrnn.filters.fine_grid import FineGrid
 from mepfrnn.filters.resampling import Method, ancestors, effective_sample_size
 from mepfrnn.geometry import TWO_PI
 from mepfrnn.simulate import SimConfig
@@ -74,6 +74,7 @@ class ParticleFilterBase(Filter):
 
     #: Rows of the state (3 for a pose; the MKF adds 6 covariance entries).
     state_rows: int = 3
+    grid: FineGrid
 
     def __init__(
         self,
@@ -94,7 +95,7 @@ class ParticleFilterBase(Filter):
         self.config = config
         self._num_particles = num_particles
         self.tensors = world.tensors(self.device)
-        self.grid = BeaconGrid(self.tensors, sim.num_beacons)
+        self.grid = self._build_grid()
         self.generator = torch.Generator(device=self.device)
         self.batch_size = 0
         self._state = torch.empty(0)
@@ -187,6 +188,10 @@ class ParticleFilterBase(Filter):
         return self._w.clone()
 
     # --- for subclasses ---------------------------------------------------------------------
+
+    @abstractmethod
+    def _build_grid(self) -> FineGrid:
+        """The fine grid whose cell index :meth:`_advance` returns (it gives the obstacle check)."""
 
     @abstractmethod
     def _initialize(self, state: torch.Tensor, init_pose: torch.Tensor | None) -> None:

@@ -25,6 +25,7 @@ import torch
 from pydantic import Field
 
 from mepfrnn.filters.particles import ParticleConfig, ParticleFilterBase, motion_heading, wrap_
+from mepfrnn.filters.range_table import RangeTable
 from mepfrnn.filters.registry import register_filter
 from mepfrnn.simulate import SimConfig
 from mepfrnn.world import World
@@ -46,6 +47,7 @@ class ParticleFilter(ParticleFilterBase):
     """PF: K weighted pose particles per trajectory, vectorised over trajectories and particles."""
 
     kind = "pf"
+    grid: RangeTable
 
     def __init__(
         self,
@@ -65,6 +67,9 @@ class ParticleFilter(ParticleFilterBase):
         self._noise = torch.empty(0)
         self._loglik = torch.empty(0)
 
+    def _build_grid(self) -> RangeTable:
+        return RangeTable(self.tensors, self.sim.num_beacons)
+
     def _allocate(self, batch_size: int) -> None:
         self._noise = torch.empty(3, batch_size, self.num_particles, device=self.device)
         self._loglik = torch.empty(batch_size, self.num_particles, device=self.device)
@@ -77,31 +82,32 @@ class ParticleFilter(ParticleFilterBase):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         state = self._state
         shift = motion.T[:, :, None]  # (3, B, 1)
+        # Gaussian noise; the heading row only when it has any (the RNG is a hot spot).
+        rows = 3 if self._heading_noise or jitter is not None and self.config.jitter_heading else 2
+        turned = rows == 3  # headings that may have left [-pi, pi) and need wrapping
         if self.config.heading_from_motion:
             direction, moving = motion_heading(motion)
-            still = (1.0 - moving)[:, None]
-            state[2].mul_(still).add_(still * motion[:, 2:3] + moving[:, None] * direction[:, None])
+            if bool(moving.all()):  # the usual step: every heading is the step's direction
+                state[2].copy_(direction[:, None].expand(state.shape[1:]))
+            else:
+                still = (1.0 - moving)[:, None]
+                turn = still * motion[:, 2:3] + moving[:, None] * direction[:, None]
+                state[2].mul_(still).add_(turn)
+                turned = True
         else:
             state[2].add_(shift[2])
+            turned = True
         std = self._process
         if jitter is not None:  # independent Gaussians: one draw with the combined std
             std = (std.square() + jitter.square()).sqrt_()
         state[:2].add_(shift[:2])
-        # Gaussian noise; the heading row only when it has any (the RNG is a hot spot).
-        rows = 3 if self._heading_noise or jitter is not None and self.config.jitter_heading else 2
         noise = self._noise[:rows].normal_(generator=self.generator)
         state[:rows].addcmul_(noise, std[:rows])
-        wrap_(state[2])
+        if turned:
+            wrap_(state[2])
 
-        x, y = state[0], state[1]
         cell = self.grid.cell_index_xy(state[:2])
-        loglik = self._loglik
-        for i, dist in enumerate(self.grid.nearest(x, y, cell)[0]):
-            error = torch.sub(dist, measurement[:, i : i + 1], out=dist)
-            if i == 0:
-                torch.mul(error, error, out=loglik)
-            else:
-                loglik.addcmul_(error, error)
+        loglik = self.grid.squared_error(cell, measurement, out=self._loglik)
         loglik.mul_(-0.5 / self.config.measurement_std**2)
         return loglik, cell
 

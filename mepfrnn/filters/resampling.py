@@ -7,7 +7,7 @@ Both return *flat* ancestor indices (B * K,) into the particles of all rows flat
 K ancestors in its own block, so that one 1-D ``index_select`` per state row resamples. A particle
 of zero weight is never chosen. Neither uses ``searchsorted`` (a binary search per draw, the
 slowest op of a CPU particle filter): they count, for every particle i, the draws at or below
-its cumulative weight c_i, and turn those counts into ancestors with ``bincount`` + ``cumsum``.
+its cumulative weight c_i, and turn those counts into ancestors with a histogram + ``cumsum``.
 
 * Systematic draws are (j + u) / K, so the count below c is ``ceil(K c - u)`` in closed form.
 * Multinomial draws are K sorted uniforms (normalised cumulative sums of K + 1 exponentials, the
@@ -28,6 +28,8 @@ import torch
 Method = Literal["multinomial", "systematic"]
 #: Up to this many particles in all, multinomial uses ``torch.multinomial`` (fewer ops).
 SMALL = 2048
+#: Smallest positive float32 (a multinomial draw is never exactly 0).
+_TINY = torch.finfo(torch.float32).tiny
 
 
 def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:
@@ -47,36 +49,47 @@ def multinomial_ancestors(weights: torch.Tensor, generator: torch.Generator) -> 
     """K draws per row from the categorical distribution of each row of ``weights`` (B, K)."""
     batch, k = weights.shape
     device = weights.device
-    row_of = torch.arange(batch, device=device)[:, None]
     if batch * k <= SMALL:
         draws = torch.multinomial(weights, k, replacement=True, generator=generator)
+        row_of = torch.arange(batch, device=device)[:, None]
         return draws.add_(row_of * k).view(-1)
-    c = _cumulative(weights)
-    spacing = torch.rand(batch, k + 1, generator=generator, device=device)
-    spacing.neg_().add_(1.0).log_().neg_()  # Exp(1): -log(1 - U), finite for U in [0, 1)
-    sums = spacing.cumsum_(-1)
-    # Sorted uniforms in [0, 1], each row followed by `scan` padding entries of +inf.
-    bucket = torch.div(sums[:, :k], sums[:, k:])
-    index = _bucket(bucket, k, row_of)
-    counts = torch.bincount(index.view(-1), minlength=batch * k)
+    offsets = torch.arange(0, batch * k, k, device=device)[:, None] if batch > 1 else None
+    # Cumulative weights scaled to [0, K]: bucket b of the K equal buckets is [b, b + 1).
+    c = weights.cumsum(-1)
+    c.mul_(torch.div(float(k), c[:, -1:]))
+    c[:, -1] = float(k)  # every draw is at or below the last particle's end
+    # K sorted uniforms on [0, K]: partial sums of K + 1 Exp(1) draws over their total. The
+    # draws are log1p(-U) = -Exp(1) (finite for U in [0, 1)); the signs cancel in the ratio.
+    e = torch.rand(batch, k + 1, generator=generator, device=device).neg_().log1p_()
+    e.cumsum_(-1)
+    draws = torch.mul(e[:, :k], torch.div(float(k), e[:, k:]))
+    draws.clamp_(min=_TINY)  # a draw of exactly 0 would pick a leading zero-weight particle
+    counts = _histogram(_bucket(draws, k, offsets), batch * k)
     scan = int(counts.max())
-    padded = torch.full((batch, k + scan), math.inf, device=device)
-    padded[:, :k] = bucket
-    flat = padded.view(-1)
-    # First padded position of every bucket: draws before it, plus the padding of earlier rows.
-    first = counts.cumsum(0).sub_(counts).view(batch, k).add_(row_of * scan)
-    base = first.view(-1).index_select(0, _bucket(c, k, row_of).view(-1)).view(batch, k)
+    width = k + scan  # each row's draws, then `scan` entries of +inf
+    padded = torch.full((batch, width), math.inf, device=device)
+    padded[:, :k] = draws
+    # Padded position of the first draw of every bucket: draws before it (in all rows, as the
+    # cumulative count runs over rows), plus the padding of earlier rows.
+    first = counts.cumsum(0).sub_(counts)
+    if offsets is not None:
+        first.view(batch, k).add_(offsets // k * scan)
+    base = first.index_select(0, _bucket(c, k, offsets))
     # In c's bucket, count the draws <= c among the next `scan` entries from the bucket's
-    # start (entries of later buckets and the padding are all > c).
-    ahead = torch.empty(batch, k, device=device)
-    hit = torch.empty(batch, k, dtype=torch.bool, device=device)
-    small = torch.uint8 if scan < 256 else torch.long  # the scan is ~7 in practice
-    inside = torch.zeros(batch, k, dtype=small, device=device)
+    # start (entries of later buckets and the padding are all > c). Row by row: one
+    # (scan, B * K) gather costs more than these small ops
+    # (Comparisons in place in float, 0.0 or 1.0, are faster than into a bool tensor.)
+    flat, c_flat = padded.view(-1), c.view(-1)
+    ahead = torch.empty_like(c_flat)
+    inside = torch.zeros_like(c_flat)
     for r in range(scan):
-        torch.index_select(flat[r:], 0, base.view(-1), out=ahead.view(-1))
-        inside.add_(torch.le(ahead, c, out=hit).view(small) if small is torch.uint8 else hit)
-    below = base.sub_(row_of * (k + scan)).add_(inside)  # + draws in earlier buckets
-    return _expand(below, row_of)
+        torch.index_select(flat[r:], 0, base, out=ahead)
+        inside.add_(ahead.le_(c_flat))
+    ends = base.add_(inside.long())
+    # `ends` is the padded position of the first draw above each particle's end; the draw at
+    # padded position p descends from the number of particles (of all rows) whose end is <= p.
+    marks = _histogram(ends, batch * width + 1)
+    return marks[: batch * width].cumsum_(0).view(batch, width)[:, :k].reshape(-1)
 
 
 def _expand(ends: torch.Tensor, row_of: torch.Tensor) -> torch.Tensor:
@@ -85,14 +98,24 @@ def _expand(ends: torch.Tensor, row_of: torch.Tensor) -> torch.Tensor:
     Draw j of a row descends from the number of particles whose end is <= j, which is a
     ``bincount`` of the ends and a ``cumsum`` (cheaper than ``repeat_interleave``)."""
     batch, k = ends.shape
-    marks = torch.bincount(ends.add_(row_of * k).view(-1), minlength=batch * k + 1)
+    marks = _histogram(ends.add_(row_of * k).view(-1), batch * k + 1)
     return marks[: batch * k].cumsum_(0)
 
 
-def _bucket(values: torch.Tensor, k: int, row_of: torch.Tensor) -> torch.Tensor:
-    """Flat bucket index row * k + floor(value * k) (clamped to the row) of values in [0, 1]."""
-    index = torch.mul(values, float(k)).long().clamp_(0, k - 1)
-    return index.add_(row_of * k)
+def _histogram(index: torch.Tensor, size: int) -> torch.Tensor:
+    """``bincount(index, minlength=size)`` for flat indices below ``size``, as an ``index_add_``
+    of ones (a third faster on a CPU)."""
+    ones = torch.ones(1, dtype=torch.long, device=index.device).expand(index.shape[0])
+    return torch.zeros(size, dtype=torch.long, device=index.device).index_add_(0, index, ones)
+
+
+def _bucket(values: torch.Tensor, k: int, offsets: torch.Tensor | None) -> torch.Tensor:
+    """Flat bucket index (B * K,) row * K + floor(value) (clamped to the row) of values in
+    [0, K]; ``offsets`` (B, 1) is row * K, or None for one row."""
+    index = values.long().clamp_(0, k - 1)
+    if offsets is not None:
+        index.add_(offsets)
+    return index.view(-1)
 
 
 def systematic_ancestors(weights: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
