@@ -104,6 +104,7 @@ class ParticleFilterBase(Filter):
         self._logw_spare = torch.empty(0)
         self._free = torch.empty(0)
         self._w = torch.empty(0)
+        self._trig = torch.empty(0)
         self._fresh = True
         self._estimate: torch.Tensor | None = None
         jitter = [config.jitter_xy] * 2 + [config.jitter_heading]
@@ -140,6 +141,7 @@ class ParticleFilterBase(Filter):
         self._logw_spare = torch.empty_like(self._logw)
         self._free = torch.empty_like(self._logw)
         self._w = torch.full((batch_size, k), 1.0 / k, device=self.device)
+        self._trig = torch.empty(4, batch_size, k, device=self.device)
         self._fresh = True
         self._estimate = None
         self._allocate(batch_size)
@@ -159,7 +161,7 @@ class ParticleFilterBase(Filter):
         free = self._free
         weighted = torch.add(logw, free, out=self._logw_spare)
         top = weighted.amax(-1, keepdim=True)
-        dead = torch.isinf(top).view(-1)
+        dead = top.view(-1) == -math.inf
         if bool(dead.any()):
             self._degenerate(dead, logw, weighted)
             top = weighted.amax(-1, keepdim=True)
@@ -170,11 +172,16 @@ class ParticleFilterBase(Filter):
         if self._estimate is None:
             if self.batch_size == 0:
                 raise RuntimeError("estimate() before reset()")
-            w = self._w
+            # Weighted sums of x, y, sin and cos of every trajectory: one batched
+            # matrix-vector product (B, 4, K) @ (B, K, 1) over a reused buffer.
+            trig = self._trig
             heading = self._state[2]
-            trig = torch.stack([self._state[0], self._state[1], heading.sin(), heading.cos()])
-            mean = trig.mul_(w).sum(-1)  # (4, B): x, y, sin, cos weighted sums
-            self._estimate = torch.stack([mean[0], mean[1], torch.atan2(mean[2], mean[3])], -1)
+            trig[:2].copy_(self._state[:2])
+            torch.sin(heading, out=trig[2])
+            torch.cos(heading, out=trig[3])
+            mean = torch.bmm(trig.transpose(0, 1), self._w.unsqueeze(-1)).squeeze(-1)  # (B, 4)
+            heading_mean = torch.atan2(mean[:, 2:3], mean[:, 3:4])
+            self._estimate = torch.cat([mean[:, :2], heading_mean], -1)
         return self._estimate
 
     def particles(self) -> torch.Tensor | None:

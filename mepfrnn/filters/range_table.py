@@ -45,7 +45,7 @@ class RangeTable(FineGrid):
         self._rows = list(self.distances)
         #: Largest difference between a tabulated and an exact distance.
         self.max_error = math.sqrt(0.5) / subdivisions
-        self._buffers_k: dict[tuple[int, ...], torch.Tensor] = {}
+        self._buffers_k: dict[tuple[int, ...], tuple[torch.Tensor, list[torch.Tensor]]] = {}
 
     def squared_error(
         self, cell: torch.Tensor, measurement: torch.Tensor, out: torch.Tensor
@@ -53,10 +53,10 @@ class RangeTable(FineGrid):
         """``sum_i (y_i - d_i)^2`` into ``out`` (B, K): ``measurement`` y (B, k) sorted, d the
         tabulated distances of each particle's ``cell`` (B, K)."""
         flat = cell.view(-1)
-        diff = self._diff_buffer(cell.shape, cell.device)
-        for table, row in zip(self._rows, diff.view(self.k, -1), strict=True):
+        diff, rows = self._diff_buffer(cell.shape, cell.device)
+        for table, row in zip(self._rows, rows, strict=True):
             torch.index_select(table, 0, flat, out=row)
-        diff.sub_(measurement.T[:, :, None])
+        diff.sub_(measurement.t().unsqueeze(-1))
         diff.square_()
         return torch.sum(diff, 0, out=out)
 
@@ -65,15 +65,19 @@ class RangeTable(FineGrid):
         cell = self.cell_index(x, y).view(-1)
         return self.distances[:, cell].view(self.k, *x.shape)
 
-    def _diff_buffer(self, shape: torch.Size, device: torch.device) -> torch.Tensor:
+    def _diff_buffer(
+        self, shape: torch.Size, device: torch.device
+    ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """A reused (k, *shape) buffer and its k rows flattened (views cost like small ops)."""
         key = tuple(shape)
-        buf = self._buffers_k.get(key)
-        if buf is None or buf.device != device:
+        entry = self._buffers_k.get(key)
+        if entry is None or entry[0].device != device:
             if len(self._buffers_k) > 8:
                 self._buffers_k.clear()
             buf = torch.empty((self.k, *shape), device=device)
-            self._buffers_k[key] = buf
-        return buf
+            entry = (buf, list(buf.view(self.k, -1)))
+            self._buffers_k[key] = entry
+        return entry
 
 
 def _distances(tensors: WorldTensors, k: int, grid: FineGrid) -> torch.Tensor:

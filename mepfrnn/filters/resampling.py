@@ -53,7 +53,9 @@ def multinomial_ancestors(weights: torch.Tensor, generator: torch.Generator) -> 
         draws = torch.multinomial(weights, k, replacement=True, generator=generator)
         row_of = torch.arange(batch, device=device)[:, None]
         return draws.add_(row_of * k).view(-1)
-    offsets = torch.arange(0, batch * k, k, device=device)[:, None] if batch > 1 else None
+    offsets = None
+    if batch > 1:
+        offsets = torch.arange(0, batch * k, k, dtype=torch.int32, device=device)[:, None]
     # Cumulative weights scaled to [0, K]: bucket b of the K equal buckets is [b, b + 1).
     c = weights.cumsum(-1)
     c.mul_(torch.div(float(k), c[:, -1:]))
@@ -65,31 +67,32 @@ def multinomial_ancestors(weights: torch.Tensor, generator: torch.Generator) -> 
     draws = torch.mul(e[:, :k], torch.div(float(k), e[:, k:]))
     draws.clamp_(min=_TINY)  # a draw of exactly 0 would pick a leading zero-weight particle
     counts = _histogram(_bucket(draws, k, offsets), batch * k)
-    scan = int(counts.max())
-    width = k + scan  # each row's draws, then `scan` entries of +inf
+    # In c's bucket, count the draws <= c by a branch-free binary search over the next
+    # 2^m - 1 >= (fullest bucket) entries from the bucket's start: they are sorted, and those
+    # of later buckets and the padding are all > c.
+    m = int(counts.max()).bit_length()
+    width = k + (1 << m) - 1  # each row's draws, then 2^m - 1 entries of +inf
     padded = torch.full((batch, width), math.inf, device=device)
     padded[:, :k] = draws
     # Padded position of the first draw of every bucket: draws before it (in all rows, as the
     # cumulative count runs over rows), plus the padding of earlier rows.
-    first = counts.cumsum(0).sub_(counts)
+    first = counts.cumsum(0, dtype=torch.int32).sub_(counts)  # int32 indices: no mixed types
     if offsets is not None:
-        first.view(batch, k).add_(offsets // k * scan)
-    base = first.index_select(0, _bucket(c, k, offsets))
-    # In c's bucket, count the draws <= c among the next `scan` entries from the bucket's
-    # start (entries of later buckets and the padding are all > c). Row by row: one
-    # (scan, B * K) gather costs more than these small ops
-    # (Comparisons in place in float, 0.0 or 1.0, are faster than into a bool tensor.)
-    flat, c_flat = padded.view(-1), c.view(-1)
-    ahead = torch.empty_like(c_flat)
-    inside = torch.zeros_like(c_flat)
-    for r in range(scan):
-        torch.index_select(flat[r:], 0, base, out=ahead)
-        inside.add_(ahead.le_(c_flat))
-    ends = base.add_(inside.long())
+        first.view(batch, k).add_(offsets // k * (width - k))
+    ends = first.index_select(0, _bucket(c, k, offsets))
+    # Non-negative floats compare like their int32 bit patterns, and an in-place comparison
+    # of int32 (giving 0 or 1) is faster than one into a bool tensor.
+    flat, bound = padded.view(-1).view(torch.int32), c.view(-1).view(torch.int32)
+    probe = torch.empty_like(ends)
+    value = torch.empty_like(bound)
+    for step in (1 << i for i in reversed(range(m))):
+        torch.index_select(flat, 0, torch.add(ends, step - 1, out=probe), out=value)
+        ends.add_(value.le_(bound), alpha=step)
     # `ends` is the padded position of the first draw above each particle's end; the draw at
     # padded position p descends from the number of particles (of all rows) whose end is <= p.
     marks = _histogram(ends, batch * width + 1)
-    return marks[: batch * width].cumsum_(0).view(batch, width)[:, :k].reshape(-1)
+    ancestors = marks[: batch * width].cumsum(0, dtype=torch.long)
+    return ancestors.view(batch, width)[:, :k].reshape(-1)
 
 
 def _expand(ends: torch.Tensor, row_of: torch.Tensor) -> torch.Tensor:
@@ -99,20 +102,20 @@ def _expand(ends: torch.Tensor, row_of: torch.Tensor) -> torch.Tensor:
     ``bincount`` of the ends and a ``cumsum`` (cheaper than ``repeat_interleave``)."""
     batch, k = ends.shape
     marks = _histogram(ends.add_(row_of * k).view(-1), batch * k + 1)
-    return marks[: batch * k].cumsum_(0)
+    return marks[: batch * k].cumsum(0, dtype=torch.long)
 
 
 def _histogram(index: torch.Tensor, size: int) -> torch.Tensor:
-    """``bincount(index, minlength=size)`` for flat indices below ``size``, as an ``index_add_``
-    of ones (a third faster on a CPU)."""
-    ones = torch.ones(1, dtype=torch.long, device=index.device).expand(index.shape[0])
-    return torch.zeros(size, dtype=torch.long, device=index.device).index_add_(0, index, ones)
+    """``bincount(index, minlength=size)`` (as int32) for flat indices below ``size``, as an
+    ``index_add_`` of ones (a third faster on a CPU)."""
+    ones = torch.ones(1, dtype=torch.int32, device=index.device).expand(index.shape[0])
+    return torch.zeros(size, dtype=torch.int32, device=index.device).index_add_(0, index, ones)
 
 
 def _bucket(values: torch.Tensor, k: int, offsets: torch.Tensor | None) -> torch.Tensor:
-    """Flat bucket index (B * K,) row * K + floor(value) (clamped to the row) of values in
+    """Flat int32 bucket index (B * K,) row * K + floor(value) (clamped to the row) of values in
     [0, K]; ``offsets`` (B, 1) is row * K, or None for one row."""
-    index = values.long().clamp_(0, k - 1)
+    index = values.int().clamp_(0, k - 1)
     if offsets is not None:
         index.add_(offsets)
     return index.view(-1)
