@@ -1,5 +1,5 @@
 """The particle filter: interface, accuracy, options, obstacles, and its building blocks (the
-exact k-nearest-beacon tables and the resamplers)."""
+range tables, the exact k-nearest-beacon tables of the MKF, and the resamplers)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters import build_filter
 from mepfrnn.filters.beacon_grid import DIRECT_MAX, BeaconGrid
 from mepfrnn.filters.pf import ParticleFilter, PFConfig
+from mepfrnn.filters.range_table import RangeTable
 from mepfrnn.filters.resampling import ancestors
 from mepfrnn.metrics import fse
 from mepfrnn.simulate import SimConfig, simulate
@@ -193,6 +194,52 @@ def test_beacon_grid_is_exact(shipped_world: World, count: int) -> None:
     assert torch.allclose(torch.hypot(x - bx, y - by), torch.stack(rows), atol=1e-4)
     free = grid.free_cell[grid.cell_index(x, y)]
     assert torch.equal(free, tensors.is_free(torch.stack([x, y], -1)))
+
+
+def test_range_table_is_within_its_error_bound(shipped_world: World) -> None:
+    """Tabulated sorted distances equal brute force at cell centres and differ from it by at
+    most half a cell diagonal anywhere in the world (cell edges included); the obstacle mask
+    agrees with the world's."""
+    tensors = shipped_world.tensors()
+    table = RangeTable(tensors, SIM.num_beacons)
+    assert table.max_error < 0.05
+    g = torch.Generator().manual_seed(0)
+    count = 20_000
+    x = torch.rand(count, generator=g) * shipped_world.width
+    y = torch.rand(count, generator=g) * shipped_world.height
+    x[: count // 4] = torch.round(x[: count // 4] * table.n) / table.n  # on cell edges
+    x, y = x.clamp(max=shipped_world.width - 1e-3), y.clamp(max=shipped_world.height - 1e-3)
+    truth = tensors.beacon_distances(torch.stack([x, y], -1), SIM.num_beacons)
+    error = (table.lookup(x, y).T - truth).abs()
+    assert float(error.max()) <= table.max_error + 1e-5
+    assert float(error.max()) > table.max_error / 4  # it is a table, not the exact distances
+    centre_x = (torch.floor(x * table.n) + 0.5) / table.n
+    centre_y = (torch.floor(y * table.n) + 0.5) / table.n
+    at_centre = tensors.beacon_distances(torch.stack([centre_x, centre_y], -1), SIM.num_beacons)
+    assert torch.allclose(table.lookup(x, y).T, at_centre, atol=1e-5)
+    free = table.free_cell[table.cell_index(x, y)]
+    assert torch.equal(free, tensors.is_free(torch.stack([x, y], -1)))
+
+
+def test_range_table_squared_error_matches_a_hand_computation() -> None:
+    world = get_world("labyrinth")
+    table = RangeTable(world.tensors(), SIM.num_beacons)
+    g = torch.Generator().manual_seed(1)
+    x, y = torch.rand(3, 400, generator=g) * 30, torch.rand(3, 400, generator=g) * 12
+    measurement = torch.sort(torch.rand(3, SIM.num_beacons, generator=g) * 4, -1).values
+    cell = table.cell_index(x, y)
+    got = table.squared_error(cell, measurement, out=torch.empty(3, 400))
+    expected = (table.lookup(x, y) - measurement.T[:, :, None]).square().sum(0)
+    assert torch.allclose(got, expected, rtol=1e-5)
+
+
+def test_fine_grid_outside_the_world_is_blocked_and_finite() -> None:
+    world = get_world("world10")
+    table = RangeTable(world.tensors(), SIM.num_beacons)
+    x = torch.tensor([[-5.0, -0.01, 10.0, 12.0, 3.0, 1e6]] * 200)
+    y = torch.tensor([[5.0, 5.0, 5.0, 5.0, -0.5, 1e6]] * 200)
+    assert not bool(table.free_cell[table.cell_index(x, y)].any())
+    assert bool(torch.isfinite(table.lookup(x, y)).all())
 
 
 def test_beacon_grid_outside_the_world_is_blocked_and_finite() -> None:

@@ -1,17 +1,19 @@
 """Exact k-nearest-beacon distances for many particles at once, without a top-k over all beacons.
 
-A particle filter asks, every step, for the sorted distances from each of K particles to its k
-nearest of M beacons (M = 9 to 81 in the shipped worlds). ``torch.topk`` over (K, M) is the hot
-path of a plain PF and is slow on a CPU for short rows. :class:`BeaconGrid` precomputes, on a fine
-grid (``subdivisions`` cells per unit), every beacon that can be among the k nearest of *some*
-point of each cell: with R the k-th smallest farthest-distance from the cell to the beacons, a
-beacon whose nearest distance to the cell is not below R can at most tie with the k beacons that
-are always within R, so it never changes the sorted distances. Lookups then compute distances to
-only C candidates (C = 9 to 12 here) and keep the k smallest with a min/max insertion network:
+The MKF needs them exact and needs *which* beacons they are (the EKF's Jacobian); the PF only
+needs distances and reads them from a table (:mod:`mepfrnn.filters.range_table`). The MKF asks,
+every step, for the sorted distances from each of K particles to its k nearest of M beacons
+(M = 9 to 81 in the shipped worlds). ``torch.topk`` over (K, M) is slow on a CPU for short rows.
+:class:`BeaconGrid` precomputes, on a fine grid (``subdivisions`` cells per unit), every beacon
+that can be among the k nearest of *some* point of each cell: with R the k-th smallest
+farthest-distance from the cell to the beacons, a beacon whose nearest distance to the cell is
+not below R can at most tie with the k beacons that are always within R, so it never changes the
+sorted distances. Lookups then compute distances to only C candidates (C = 9 to 12 here) and keep
+the k smallest with a min/max insertion network:
 elementwise ops on contiguous (N,) rows, with no per-step allocation (buffers are reused).
 
-The grid has a one-cell blocked margin; positions outside the world map to it, so ``free`` is a
-single gather and the distances there, used only for particles that get zero weight, stay finite.
+The grid and its blocked margin are :class:`mepfrnn.filters.fine_grid.FineGrid`'s; distances in
+the margin, used only for particles that get zero weight, stay finite.
 """
 
 from __future__ import annotations

@@ -14,7 +14,9 @@
   gives weight 0 to every particle more than 0.1 off in any distance, which with a few hundred
   particles spread over the world is all of them. A Gaussian never reaches 0, ranks particles by
   how far off they are and, with sigma above the true std (default 0.3, see docs/filters.md),
-  tolerates the particle spacing.
+  tolerates the particle spacing. The distances d come from a :class:`RangeTable`: those of the
+  centre of the particle's fine cell, at most ``max_error`` (0.022 to 0.039 in the shipped
+  worlds) from the exact ones, for 5 gathers per step instead of a nearest-beacon search.
 * Obstacles, resampling, degenerate trajectories and the estimate: see
   :mod:`mepfrnn.filters.particles`.
 """

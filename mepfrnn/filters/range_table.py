@@ -9,10 +9,11 @@ up to :data:`MOST_SUBDIVISIONS`), so a lookup is k 1-D gathers at the particle's
 
 Error: each sorted distance is the k-th order statistic of 1-Lipschitz functions, hence
 1-Lipschitz itself, so the tabulated value is off by at most the distance from the particle to
-its cell centre, ``sqrt(2) / (2 n)`` (:attr:`RangeTable.max_error`: 0.028 on world10, 0.039 on
-world27). That is below the measurement noise (uniform +-0.1) and far below the likelihood's
-sigma (0.3); particles closer than a cell share a likelihood, which the process noise and jitter
-(0.02 and 0.01 per step) mix anyway. The obstacle check uses the same cell index and is exact.
+its cell centre, ``sqrt(2) / (2 n)`` (:attr:`RangeTable.max_error`: 0.022 on world10, 0.025 on
+world18, 0.031 on the labyrinth, 0.039 on world27). That is below the measurement noise
+(uniform +-0.1) and far below the likelihood's sigma (0.3); particles in the same cell share a
+likelihood, and the process noise and jitter (0.02 and 0.01 per step) move them across cells.
+The obstacle check uses the same cell index and is exact.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ import torch
 from mepfrnn.filters.fine_grid import FineGrid, cached_table, geometry_key, subdivisions_for
 from mepfrnn.geometry import WorldTensors
 
-#: Cells in a table (k float32 each: 5 MB at k = 5); big worlds get fewer subdivisions.
+#: Cells in a table (k float32 each: 5 MB at k = 5; larger tables gather more slowly, from
+#: farther down the cache hierarchy); big worlds get fewer subdivisions.
 MAX_CELLS = 1 << 18
 #: Subdivisions per unit for small worlds (error bound 0.022).
 MOST_SUBDIVISIONS = 32
