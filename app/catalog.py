@@ -217,7 +217,9 @@ class CheckpointCatalog:
             return changed
 
     def for_world(self, world: World, kind: str | None = None) -> list[CheckpointChoice]:
-        """Checkpoints usable on this world, best validation MSE_c first."""
+        """Checkpoints usable on this world: those trained on it first, each group best
+        validation MSE_c first (a world-independent mePFRNN trained on a small world has a
+        small MSE_c there, which says nothing about this world)."""
         key = world.fingerprint()
         with self._lock:
             choices = self._fits.get(key)
@@ -233,7 +235,12 @@ class CheckpointCatalog:
                     infos = []
             choices = sorted(
                 (_choice(info) for info in infos),
-                key=lambda c: (c.val_mse_c is None, c.val_mse_c or 0.0, str(c.path)),
+                key=lambda c: (
+                    c.world_name != world.name,
+                    c.val_mse_c is None,
+                    c.val_mse_c or 0.0,
+                    str(c.path),
+                ),
             )
             with self._lock:
                 self._fits[key] = choices

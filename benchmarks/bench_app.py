@@ -9,8 +9,9 @@ HeavyGRU and EnsembleGRU (K = 30). Two rates are measured per trajectory:
 * ``replay``: stepping through the recorded history again (drawing only): what scrubbing and
   replays cost.
 
-Neural filters use the best checkpoint for the world found under ``--checkpoints``; a kind
-without one gets an untrained model (same architecture, same per-step cost).
+Neural filters use the best checkpoint trained on the world found under ``--checkpoints`` (or
+usable on it, for the world-independent mePFRNN); a kind without one gets an untrained model
+(same architecture, same per-step cost).
 
     .venv/bin/python benchmarks/bench_app.py [--world world27] [--trajectories 3]
 """
@@ -49,6 +50,8 @@ def prepare_checkpoints(world_name: str, source: Path, target: Path) -> dict[str
     origin = {}
     for kind in NEURAL:
         mine = [c for c in found if c.kind == kind and c.val_mse_c is not None]
+        own = [c for c in mine if c.world_name == world.name]
+        mine = own or mine  # validation MSE_c of another world is not comparable
         if mine:
             best = min(mine, key=lambda c: c.val_mse_c)
             shutil.copytree(

@@ -498,3 +498,34 @@ def test_serve_rejects_a_bad_port() -> None:
     )
     assert result.returncode == 2
     assert "port" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_checkpoints_trained_on_the_world_are_offered_first(tmp_path: Path) -> None:
+    """A world-independent mePFRNN trained on a small world has a small validation MSE_c there;
+    on another world the catalog still lists that world's own checkpoints first, each group
+    best validation MSE_c first."""
+    from app.catalog import CheckpointCatalog
+
+    small, large = get_world("world10"), get_world("world18")
+    made = {
+        "small": (small, 0.5),
+        "large-good": (large, 3.0),
+        "large-bad": (large, 9.0),
+    }
+    for name, (world, mse) in made.items():
+        directory = untrained_checkpoint(tmp_path / name, "mepfrnn", world)
+        manifest_path = directory / "manifest.json"
+        manifest = json.loads(manifest_path.read_text())
+        manifest["best"]["val_mse_c"] = mse
+        manifest_path.write_text(json.dumps(manifest))
+    catalog = CheckpointCatalog(tmp_path)
+    assert [c.path.name for c in catalog.for_world(large, "mepfrnn")] == [
+        "large-good",
+        "large-bad",
+        "small",
+    ]
+    assert [c.path.name for c in catalog.for_world(small, "mepfrnn")] == [
+        "small",
+        "large-good",
+        "large-bad",
+    ]
