@@ -11,11 +11,12 @@ its cumulative weight c_i, and turn those counts into ancestors with a histogram
 
 * Systematic draws are (j + u) / K, so the count below c is ``ceil(K c - u)`` in closed form.
 * Multinomial draws are K sorted uniforms (normalised cumulative sums of K + 1 exponentials, the
-  order statistics of K uniforms). Their count below c is found through a bucket table: K equal
-  buckets of [0, 1], the number of draws before each bucket (``bincount`` + ``cumsum``), and a
-  scan over the few draws inside c's bucket (at most the fullest bucket, about 7 for K = 10 000).
-  Exact, and O(K) elementwise work. Up to :data:`SMALL` particles in all, ``torch.multinomial``
-  is faster (its per-draw binary search costs less than the extra ops there).
+  order statistics of K uniforms), scaled to [0, K] like the c_i. Their count below c is found
+  through a bucket table: K unit buckets, the number of draws before each bucket (histogram +
+  ``cumsum``), and a branch-free binary search over the few draws inside c's bucket (the
+  fullest bucket holds about 7 at K = 10 000: 3 probes). Exact, and O(K) elementwise work. Up to
+  :data:`SMALL` particles in all, ``torch.multinomial`` is faster (its per-draw binary search
+  costs less than the extra ops there).
 """
 
 from __future__ import annotations
