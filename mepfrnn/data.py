@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -14,6 +12,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, Field, ValidationError
 
+from mepfrnn.atomic import atomic_write
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.simulate import SimConfig, Trajectories, simulate
 from mepfrnn.world import World, world_from_json
@@ -36,22 +35,17 @@ def save_trajectories(
     """Write trajectories atomically (temporary file + rename) with world and config inside."""
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {"world": json.loads(world.to_json()), "sim": config.model_dump(), "seed": seed}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez_compressed(
-                handle,
-                starts=trajectories.starts.cpu().numpy(),
-                states=trajectories.states.cpu().numpy(),
-                motions=trajectories.motions.cpu().numpy(),
-                measurements=trajectories.measurements.cpu().numpy(),
-                collided=trajectories.collided.cpu().numpy(),
-                meta=np.array(json.dumps(meta)),
-            )
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    arrays = {
+        "starts": trajectories.starts,
+        "states": trajectories.states,
+        "motions": trajectories.motions,
+        "measurements": trajectories.measurements,
+        "collided": trajectories.collided,
+    }
+    saved = {name: value.cpu().numpy() for name, value in arrays.items()}
+    atomic_write(
+        path, lambda handle: np.savez_compressed(handle, **saved, meta=np.array(json.dumps(meta)))
+    )
 
 
 def load_trajectories(path: Path) -> tuple[Trajectories, World, SimConfig, int]:

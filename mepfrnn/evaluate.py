@@ -247,12 +247,14 @@ def _mean_std(mean: float, std: float) -> str:
     return f"{mean:.4f} ({std:.4f})"
 
 
-def _ms(value: float | None) -> str:
+def format_ms(value: float | None) -> str:
+    """Milliseconds per step for a table ("-" when not measured)."""
     return "-" if value is None else f"{value:.3f}"
 
 
-def _markdown(header: list[str], lines: list[list[str]]) -> str:
-    rows = [header, ["---"] * len(header), *lines]
+def markdown_table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
+    """A Markdown table: header row, separator, one row per line of cells."""
+    rows = [list(header), ["---"] * len(header), *map(list, lines)]
     return "\n".join("| " + " | ".join(cells) + " |" for cells in rows) + "\n"
 
 
@@ -275,11 +277,11 @@ def table1_markdown(rows: Sequence[ResultRow]) -> str:
             str(r.num_parameters),
             str(r.num_particles),
             f"{r.parameter_memory_mb:.4f}",
-            _ms(r.ms_per_step),
+            format_ms(r.ms_per_step),
         ]
         for r in rows
     ]
-    return _markdown(header, lines)
+    return markdown_table(header, lines)
 
 
 def table2_markdown(rows: Sequence[ResultRow]) -> str:
@@ -291,11 +293,11 @@ def table2_markdown(rows: Sequence[ResultRow]) -> str:
             str(r.num_particles),
             _mean_std(r.mse_c_mean, r.mse_c_std),
             _mean_std(r.fse_mean, r.fse_std),
-            _ms(r.ms_per_step),
+            format_ms(r.ms_per_step),
         ]
         for r in rows
     ]
-    return _markdown(header, lines)
+    return markdown_table(header, lines)
 
 
 def rows_csv(rows: Sequence[ResultRow]) -> str:

@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +34,7 @@ from pathlib import Path
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from mepfrnn.atomic import atomic_write_text
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.filters.base import Filter, FilterOutput
 from mepfrnn.simulate import SimConfig, Trajectories, simulate
@@ -347,15 +346,7 @@ def replay_failure(
 
 def save_search(path: Path, search: FailureSearch) -> None:
     """Write a search as JSON atomically (temporary file + rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            handle.write(search.model_dump_json(indent=2) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, search.model_dump_json(indent=2) + "\n")
 
 
 def load_search(path: Path) -> FailureSearch:

@@ -13,13 +13,18 @@ from __future__ import annotations
 
 import csv
 import io
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+from mepfrnn.atomic import atomic_write_text
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.evaluate import FilterEvaluation, ResultRow, per_step_csv
+from mepfrnn.evaluate import (
+    FilterEvaluation,
+    ResultRow,
+    format_ms,
+    markdown_table,
+    per_step_csv,
+)
 from mepfrnn.filters.base import COLORS
 from mepfrnn.results import (
     NEAR_FACTOR,
@@ -63,20 +68,6 @@ generated markers, so regenerating the tables keeps it._
 # --- files ---------------------------------------------------------------------------------
 
 
-def write_text(path: Path, text: str) -> None:
-    """Write ``text`` atomically (temporary file in the same directory, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def splice(existing: str | None, block: str) -> str:
     """The document with ``block`` between the markers; text outside them is kept. A new
     document gets a head and a placeholder section; one without markers gets the block
@@ -112,10 +103,6 @@ def _int(value: int) -> str:
     return f"{value:,}".replace(",", " ")
 
 
-def _ms(value: float | None) -> str:
-    return "-" if value is None else f"{value:.3f}"
-
-
 def _na(value: object) -> str:
     if value is None:
         return "n/a"
@@ -124,11 +111,6 @@ def _na(value: object) -> str:
     if isinstance(value, float):
         return f"{value:g}"
     return str(value)
-
-
-def _table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
-    rows = [list(header), ["---"] * len(header), *map(list, lines)]
-    return "\n".join("| " + " | ".join(cells) + " |" for cells in rows) + "\n"
 
 
 def _paper_key(row: ResultRow) -> str:
@@ -149,7 +131,7 @@ def table1_markdown(results: WorldResults) -> str:
                 _int(r.num_parameters),
                 _int(r.num_particles),
                 f"{r.parameter_memory_mb:.3f}",
-                _ms(r.ms_per_step),
+                format_ms(r.ms_per_step),
                 _na(paper.mse_c),
                 _na(paper.fse),
                 _na(paper.num_parameters),
@@ -169,7 +151,7 @@ def table1_markdown(results: WorldResults) -> str:
         "Paper parameters",
         "Paper time (ms/step)",
     ]
-    return _table(header, lines)
+    return markdown_table(header, lines)
 
 
 def table2_markdown(results: WorldResults) -> str:
@@ -184,7 +166,7 @@ def table2_markdown(results: WorldResults) -> str:
                 _int(r.num_particles),
                 _mean_std(r.mse_c_mean, r.mse_c_std),
                 _mean_std(r.fse_mean, r.fse_std),
-                _ms(r.ms_per_step),
+                format_ms(r.ms_per_step),
                 _na(paper.mse_c),
                 _na(paper.ms_per_step),
             ]
@@ -203,7 +185,7 @@ def table2_markdown(results: WorldResults) -> str:
             ]
         )
     header = ["Filter", "Particles", "MSE_c", "FSE", "Time (ms/step)", "Paper MSE_c", "Paper time"]
-    return _table(header, lines)
+    return markdown_table(header, lines)
 
 
 def checkpoints_markdown(results: WorldResults) -> str:
@@ -237,12 +219,12 @@ def checkpoints_markdown(results: WorldResults) -> str:
         "Stored as",
         "weights.pt (MB)",
     ]
-    return _table(header, lines)
+    return markdown_table(header, lines)
 
 
 def goals_markdown(checks: Sequence[GoalCheck]) -> str:
     lines = [[c.world, c.goal, f"**{c.status}**", c.detail] for c in checks]
-    return _table(["World", "Goal", "Status", "Numbers"], lines)
+    return markdown_table(["World", "Goal", "Status", "Numbers"], lines)
 
 
 def settings_markdown(worlds: Sequence[WorldResults]) -> str:
@@ -277,7 +259,7 @@ def settings_markdown(worlds: Sequence[WorldResults]) -> str:
         "Created (UTC)",
         "Commit",
     ]
-    return _table(header, lines)
+    return markdown_table(header, lines)
 
 
 def world_markdown(results: WorldResults, files: Path, plotted: bool) -> str:
@@ -465,7 +447,7 @@ def write_documents(
                 plotted.add(r.world)
         text_files[document] = splice(existing, document_block(worlds, Path(FILES_DIR), plotted))
         for path, text in text_files.items():
-            write_text(path, text)
+            atomic_write_text(path, text)
             written.append(path)
     except OSError as error:
         raise MepfrnnError(f"cannot write the results under {docs_dir}: {error}") from None
@@ -509,7 +491,7 @@ def generate(
     for world in world_models:
         results = evaluate_world(world, config, log)
         try:
-            write_text(files_dir / f"{world.name}.json", results_json(results))
+            atomic_write_text(files_dir / f"{world.name}.json", results_json(results))
         except OSError as error:
             raise MepfrnnError(f"cannot write results to {files_dir}: {error}") from None
         fresh[world.name] = results

@@ -29,6 +29,7 @@ from typing import Any, Literal
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from mepfrnn.atomic import atomic_write_text
 from mepfrnn.checkpoint import (
     MANIFEST_NAME,
     WEIGHTS_NAME,
@@ -38,7 +39,6 @@ from mepfrnn.checkpoint import (
     Normalization,
     WeightsDtype,
     atomic_torch_save,
-    atomic_write,
     git_commit,
     model_class,
     now_iso,
@@ -293,7 +293,7 @@ def _rewrite_metrics(path: Path, keep_epochs: int) -> None:
             except (ValueError, KeyError, TypeError):
                 continue  # a torn last line after a kill
     text = "".join(f"{line}\n" for line in lines)
-    atomic_write(path, lambda handle: handle.write(text.encode()))
+    atomic_write_text(path, text)
 
 
 # --- the loop -------------------------------------------------------------------------------

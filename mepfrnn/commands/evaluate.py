@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from mepfrnn.atomic import atomic_write_text
 from mepfrnn.checkpoint import CHECKPOINTS_DIR
 from mepfrnn.data import DATA_DIR, load_or_simulate
 from mepfrnn.errors import MepfrnnError
@@ -40,7 +41,7 @@ from mepfrnn.evaluate import (
 )
 from mepfrnn.progress import Progress
 from mepfrnn.results import DEFAULT_SWEEP_TEST_SIZE, ResultsConfig
-from mepfrnn.results_doc import DOCS_DIR, generate, write_text
+from mepfrnn.results_doc import DOCS_DIR, generate
 from mepfrnn.simulate import SimConfig
 from mepfrnn.world import get_world
 
@@ -168,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         for name, text in files.items():
-            write_text(out_dir / name, text)
+            atomic_write_text(out_dir / name, text)
     except OSError as error:
         raise MepfrnnError(f"cannot write results to {out_dir}: {error}") from None
 

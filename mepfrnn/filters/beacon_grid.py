@@ -53,7 +53,6 @@ class BeaconGrid(FineGrid):
         self._rows_x, self._rows_y = list(self.cand_x), list(self.cand_y)
         self.beacon_x = tensors.beacons[:, 0].float().contiguous()
         self.beacon_y = tensors.beacons[:, 1].float().contiguous()
-        self._work: dict[tuple[int, ...], _Workspace] = {}
 
     # --- lookups ----------------------------------------------------------------------------
 
@@ -138,15 +137,13 @@ class BeaconGrid(FineGrid):
         torch.gather(ws.by, 0, ws.slot, out=ws.sel_y)
         return list(ws.dist.sqrt_()), ws.sel_x, ws.sel_y
 
-    def _workspace(self, shape: torch.Size | tuple[int, ...], device: torch.device) -> _Workspace:
-        key = tuple(shape)
-        ws = self._work.get(key)
-        if ws is None or ws.device != device:
-            if len(self._work) > 8:
-                self._work.clear()
-            ws = _Workspace(key, self.num_candidates, self.k, device)
-            self._work[key] = ws
-        return ws
+    def _workspace(self, shape: torch.Size, device: torch.device) -> _Workspace:
+        return self.reused(
+            "candidates",
+            shape,
+            device,
+            lambda: _Workspace(tuple(shape), self.num_candidates, self.k, device),
+        )
 
 
 class _SlotBits:
@@ -162,7 +159,6 @@ class _Workspace:
     def __init__(
         self, shape: tuple[int, ...], candidates: int, k: int, device: torch.device
     ) -> None:
-        self.device = device
         full = (candidates, *shape)
         self.bxy = torch.empty((2, *full), device=device)
         self.bx, self.by = self.bxy[0], self.bxy[1]

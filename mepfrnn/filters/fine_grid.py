@@ -13,10 +13,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any, TypeVar
 
 import torch
 
 from mepfrnn.geometry import WorldTensors
+
+T = TypeVar("T")
 
 #: Most tables kept in the per-process cache before it is cleared.
 MAX_CACHED_TABLES = 32
@@ -59,7 +62,7 @@ class FineGrid:
         self.num_cells = self.nx * self.ny
         key = ("free", subdivisions, *geometry_key(tensors))
         self.free_cell, self.log_free = cached_table(key, lambda: _free_tables(tensors, self))
-        self._buffers: dict[tuple[int, ...], _CellBuffers] = {}
+        self._buffers: dict[tuple[str, tuple[int, ...], str], Any] = {}
 
     def cell_index(
         self, x: torch.Tensor, y: torch.Tensor, out: torch.Tensor | None = None
@@ -91,17 +94,21 @@ class FineGrid:
         y = ((index // self.nx).double() - 0.5) * size
         return x, y
 
-    def _cell_buffers(
-        self, shape: torch.Size | tuple[int, ...], device: torch.device
-    ) -> _CellBuffers:
-        key = tuple(shape)
-        buf = self._buffers.get(key)
-        if buf is None or buf.cell.device != device:
-            if len(self._buffers) > 8:
+    def _cell_buffers(self, shape: torch.Size, device: torch.device) -> _CellBuffers:
+        return self.reused("cell", shape, device, lambda: _CellBuffers(tuple(shape), device))
+
+    def reused(
+        self, name: str, shape: torch.Size, device: torch.device, make: Callable[[], T]
+    ) -> T:
+        """The work buffers ``name`` of one query shape, made once by ``make`` and reused from
+        step to step (allocation and even view creation cost like small ops in the hot path)."""
+        key = (name, tuple(shape), str(device))
+        found = self._buffers.get(key)
+        if found is None:
+            if len(self._buffers) > 16:
                 self._buffers.clear()
-            buf = _CellBuffers(key, device)
-            self._buffers[key] = buf
-        return buf
+            found = self._buffers[key] = make()
+        return found
 
 
 class _CellBuffers:

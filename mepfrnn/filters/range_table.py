@@ -47,7 +47,6 @@ class RangeTable(FineGrid):
         self._rows = list(self.distances)
         #: Largest difference between a tabulated and an exact distance.
         self.max_error = math.sqrt(0.5) / subdivisions
-        self._buffers_k: dict[tuple[int, ...], tuple[torch.Tensor, list[torch.Tensor]]] = {}
 
     def squared_error(
         self, cell: torch.Tensor, measurement: torch.Tensor, out: torch.Tensor
@@ -70,16 +69,13 @@ class RangeTable(FineGrid):
     def _diff_buffer(
         self, shape: torch.Size, device: torch.device
     ) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """A reused (k, *shape) buffer and its k rows flattened (views cost like small ops)."""
-        key = tuple(shape)
-        entry = self._buffers_k.get(key)
-        if entry is None or entry[0].device != device:
-            if len(self._buffers_k) > 8:
-                self._buffers_k.clear()
+        """A (k, *shape) buffer and its k rows flattened."""
+
+        def make() -> tuple[torch.Tensor, list[torch.Tensor]]:
             buf = torch.empty((self.k, *shape), device=device)
-            entry = (buf, list(buf.view(self.k, -1)))
-            self._buffers_k[key] = entry
-        return entry
+            return buf, list(buf.view(self.k, -1))
+
+        return self.reused("diff", shape, device, make)
 
 
 def _distances(tensors: WorldTensors, k: int, grid: FineGrid) -> torch.Tensor:
