@@ -306,6 +306,7 @@ def load_checkpoint(
         safe_torch_load(weights_path, "checkpoint weights"), model, weights_path
     )
     model.load_state_dict(state)
+    model.precision = manifest.train_config.get("precision", "float32")
     return model.to(device).eval(), manifest
 
 

@@ -49,7 +49,7 @@ from mepfrnn.checkpoint import (
 from mepfrnn.data import load_or_simulate
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.metrics import LOSSES, fse, mse_c
-from mepfrnn.models.base import NeuralModel
+from mepfrnn.models.base import NeuralModel, Precision
 from mepfrnn.progress import Progress
 from mepfrnn.simulate import SimConfig, Trajectories
 from mepfrnn.world import World, world_from_json
@@ -86,11 +86,68 @@ class TrainConfig(BaseModel):
     device: str = Field("cpu", description="torch device, e.g. cpu or cuda")
     threads: int | None = Field(None, gt=0, description="torch CPU threads (None: torch default)")
     dtype: WeightsDtype = Field("float32", description="storage dtype of checkpoint parameters")
+    precision: Precision = Field(
+        "float32", description="matmul precision: float32, or bfloat16 autocast (float32 state)"
+    )
+    budget_minutes: float | None = Field(
+        None,
+        gt=0,
+        description="total CPU-minutes (process time) of the run over all resumes (None: none)",
+    )
+    lr_schedule: Literal["constant", "cosine"] = Field(
+        "constant", description="cosine: decay to lr/20 over budget_minutes (or minutes)"
+    )
+    warmup_steps: int = Field(0, ge=0, description="optimizer steps of linear lr warm-up")
+    curriculum_steps: int | None = Field(
+        None,
+        gt=0,
+        description="train on the first N steps of each trajectory, growing to all of them "
+        "over the first half of the schedule (None: always all)",
+    )
     data_dir: str = Field("data", description="cache directory of simulated data sets")
     model_args: dict[str, Any] = Field(
         default_factory=dict, description="model Config overrides (JSON object)"
     )
     sim: SimConfig = Field(default_factory=SimConfig, description="simulation (JSON object)")
+
+
+# The ``fast`` recipe option (``mepfrnn train --fast``): every change that won the ablation of
+# docs/training.md, as TrainConfig overrides on top of the paper's recipe.
+FAST_RECIPE: dict[str, Any] = {
+    "precision": "bfloat16",
+    "optimizer": "adam",
+    "lr": 2e-3,
+    "lr_schedule": "cosine",
+    "warmup_steps": 20,
+}
+
+
+def schedule_fraction(config: TrainConfig, seconds: float) -> float:
+    """How far through its schedule a run is, 0..1: CPU seconds against ``budget_minutes``, or
+    wall seconds against ``minutes`` (no horizon: 0)."""
+    horizon = config.budget_minutes or config.minutes
+    return min(1.0, seconds / (horizon * 60.0)) if horizon else 0.0
+
+
+def learning_rate(config: TrainConfig, step: int, seconds: float) -> float:
+    """The learning rate of optimizer step ``step`` (0-based) after ``seconds`` of training."""
+    lr = config.lr
+    if config.lr_schedule == "cosine":
+        floor, fraction = 0.05, schedule_fraction(config, seconds)
+        lr *= floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * fraction))
+    if config.warmup_steps and step < config.warmup_steps:
+        lr *= (step + 1) / config.warmup_steps
+    return lr
+
+
+def sequence_steps(config: TrainConfig, total: int, seconds: float) -> int:
+    """Trajectory steps to train on now: the curriculum grows from ``curriculum_steps`` to all
+    ``total`` over the first half of the schedule."""
+    if config.curriculum_steps is None or config.curriculum_steps >= total:
+        return total
+    grown = min(1.0, 2.0 * schedule_fraction(config, seconds))
+    start = config.curriculum_steps
+    return min(total, math.ceil(start + grown * (total - start)))
 
 
 class EpochMetrics(BaseModel):
@@ -105,6 +162,9 @@ class EpochMetrics(BaseModel):
     best_val_mse_c: float | None  # the best validation MSE_c so far
     lr: float
     partial: bool = False  # cut short by the time budget
+    cpu_seconds: float | None = None  # process CPU time of the run (all invocations)
+    warmup_seconds: float | None = None  # first step's extra time in this invocation (compile)
+    sequence_steps: int | None = None  # trajectory steps trained on (curriculum)
 
 
 @dataclass
@@ -164,6 +224,14 @@ def make_optimizer(model: NeuralModel, config: TrainConfig) -> torch.optim.Optim
     return torch.optim.RMSprop(params, lr=config.lr)
 
 
+def _warmup(step_times: list[float]) -> float | None:
+    """The first step's time beyond the median step's: compile and warm-up, in seconds."""
+    if len(step_times) < 2:
+        return None
+    rest = sorted(step_times[1:])
+    return round(max(0.0, step_times[0] - rest[len(rest) // 2]), 3)
+
+
 def _finite(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
@@ -220,6 +288,7 @@ class RunInfo(BaseModel):
     train_config: dict[str, Any]
     epoch: int
     seconds: float
+    cpu_seconds: float | None = None
     stop_reason: str | None = None
 
     def world_model(self) -> World:
@@ -332,9 +401,12 @@ def train(
             f"{out_dir} already holds a training run; resume it or choose to overwrite it"
         )
     seconds0 = float(state["seconds"]) if state else 0.0
+    cpu0 = float(state.get("cpu_seconds", seconds0)) if state else 0.0
+    step = int(state.get("step", 0)) if state else 0
     epoch = int(state["epoch"]) if state else 0
     torch.manual_seed(config.seed)
     model = build_model(kind, world, config)  # before touching files: a bad config fails here
+    model.precision = config.precision
     commit = git_commit()
     if state is None:
         clear_run(out_dir)
@@ -342,6 +414,7 @@ def train(
     metrics_path = out_dir / METRICS_NAME
     _rewrite_metrics(metrics_path, epoch)
     started = time.perf_counter()
+    cpu_started = time.process_time()
 
     def stopping() -> bool:
         return stop is not None and stop.is_set()
@@ -362,6 +435,7 @@ def train(
         previous = _resume_best(out_dir, kind, state.get("best")) if state else None
         return TrainResult(out_dir, epoch, previous, "signal", seconds0)
 
+    cpu_started = time.process_time()  # the CPU budget counts training, not data loading
     mean, std = normalization_stats(train_data)
     model.set_normalization(mean, std)
     model.to(device)
@@ -375,46 +449,73 @@ def train(
             raise MepfrnnError(
                 f"cannot resume {out_dir}: its {LAST_NAME} does not fit the model ({error})"
             ) from None
-        for group in optimizer.param_groups:
-            group["lr"] = config.lr
         torch.set_rng_state(state["rng"])
         best = _resume_best(out_dir, kind, state.get("best"))
 
     loss_fn = LOSSES[cls.loss_name]
     budget = config.minutes * 60.0 if config.minutes is not None else None
+
+    def cpu_budget_spent() -> bool:
+        spent = cpu0 + time.process_time() - cpu_started
+        return config.budget_minutes is not None and spent >= config.budget_minutes * 60.0
+
+    def out_of_time() -> bool:
+        """This invocation's wall-clock ``minutes`` or the run's CPU ``budget_minutes`` spent."""
+        wall = budget is not None and time.perf_counter() - started >= budget
+        return wall or cpu_budget_spent()
+
+    def schedule_seconds() -> float:
+        if config.budget_minutes is not None:
+            return cpu0 + time.process_time() - cpu_started
+        return seconds0 + time.perf_counter() - started
+
     params = [p for p in model.parameters() if p.requires_grad]
     n = len(train_data)
     num_batches = math.ceil(n / config.batch_size)
-    stop_reason: StopReason = "epochs"
+    stop_reason: StopReason = "epochs" if epoch >= config.epochs else "budget"
     normalization = Normalization(mean=mean.tolist(), std=model.input_std.tolist())
+    step_times: list[float] = []  # this invocation's optimizer steps (warm-up report)
+    first_epoch = True
+    total_steps = train_data.states.shape[1]
 
-    while epoch < config.epochs:
+    spent_before = config.budget_minutes is not None and cpu0 >= config.budget_minutes * 60.0
+    while epoch < config.epochs and not spent_before:
         shuffle = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
         order = torch.randperm(n, generator=shuffle).to(device)
         model.train()
         loss_sum, loss_count, cut = 0.0, 0, False
+        steps_now = total_steps
         label = f"epoch {epoch + 1}/{config.epochs}"
         with Progress(num_batches, label, force=False) as bar:
             bar.enabled = bar.enabled and progress
             for index in range(num_batches):
                 if stopping():
                     break
+                step_started = time.perf_counter()
+                elapsed = schedule_seconds()
+                steps_now = sequence_steps(config, total_steps, elapsed)
+                for group in optimizer.param_groups:
+                    group["lr"] = learning_rate(config, step, elapsed)
                 batch = train_data.subset(
                     order[index * config.batch_size : (index + 1) * config.batch_size]
                 )
-                estimates = model(batch.motions, batch.measurements).estimates
-                loss = loss_fn(estimates, batch.states, beta=config.beta)
+                estimates = model(
+                    batch.motions[:, :steps_now], batch.measurements[:, :steps_now]
+                ).estimates
+                loss = loss_fn(estimates, batch.states[:, :steps_now], beta=config.beta)
                 optimizer.zero_grad(set_to_none=True)
                 if torch.isfinite(loss):
                     loss.backward()
                     if config.grad_clip is not None:
                         torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
                     optimizer.step()
+                    step += 1
                     loss_sum += float(loss.detach()) * len(batch)
                     loss_count += len(batch)
+                step_times.append(time.perf_counter() - step_started)
                 running = loss_sum / loss_count if loss_count else float("nan")
                 bar.update(index + 1, f"loss {running:.4g}")
-                if budget is not None and time.perf_counter() - started >= budget:
+                if out_of_time():
                     cut = index + 1 < num_batches
                     break
         if stopping():
@@ -450,7 +551,8 @@ def train(
             )
             save_checkpoint(out_dir, model, manifest)
         seconds = seconds0 + time.perf_counter() - started
-        timed_out = budget is not None and time.perf_counter() - started >= budget
+        cpu_seconds = cpu0 + time.process_time() - cpu_started
+        timed_out = out_of_time()
         reason: StopReason | None = "budget" if timed_out and epoch < config.epochs else None
         atomic_torch_save(
             {
@@ -461,6 +563,8 @@ def train(
                 "train_config": config.model_dump(mode="json"),
                 "epoch": epoch,
                 "seconds": seconds,
+                "cpu_seconds": cpu_seconds,
+                "step": step,
                 "stop_reason": reason or ("epochs" if epoch >= config.epochs else None),
                 "best": best.model_dump() if best else None,
                 "model": model.state_dict(),
@@ -477,9 +581,13 @@ def train(
             seconds=round(seconds, 3),
             best=improved,
             best_val_mse_c=best.val_mse_c if best else None,
-            lr=config.lr,
+            lr=optimizer.param_groups[0]["lr"],
             partial=cut,
+            cpu_seconds=round(cpu_seconds, 3),
+            warmup_seconds=_warmup(step_times) if first_epoch else None,
+            sequence_steps=steps_now,
         )
+        first_epoch = False
         with metrics_path.open("a") as handle:
             handle.write(line.model_dump_json() + "\n")
             handle.flush()

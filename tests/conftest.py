@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 from mepfrnn.world import World, get_world, world_paths
+
+# The fused step's compile costs seconds per new shape; the suite runs the same code eagerly and
+# tests/test_fused.py checks the compiled kernels against the plain cell.
+os.environ.setdefault("MEPFRNN_COMPILE", "0")
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE_DIR = REPO.parent / "shared" / "reference"

@@ -459,3 +459,58 @@ def test_real_model_trains_one_epoch(tmp_path: Path, kind: str) -> None:
     assert line["best"] and line["val_mse_c"] > 0
     model, manifest = load_checkpoint(out, world, kind=kind)
     assert manifest.num_parameters == sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+# --- the fast recipe's pieces ---------------------------------------------------------------
+
+
+def test_cosine_schedule_warms_up_and_decays_over_the_cpu_budget(tmp_path: Path) -> None:
+    from mepfrnn.train import learning_rate
+
+    cfg = config(tmp_path, lr=1e-2, lr_schedule="cosine", warmup_steps=4, budget_minutes=1)
+    assert learning_rate(cfg, 0, 0.0) == pytest.approx(2.5e-3)  # warm-up: 1/4 of lr
+    assert learning_rate(cfg, 10, 0.0) == pytest.approx(1e-2)
+    assert learning_rate(cfg, 10, 30.0) == pytest.approx(1e-2 * (0.05 + 0.95 * 0.5))
+    assert learning_rate(cfg, 10, 60.0) == pytest.approx(5e-4)  # the floor, lr / 20
+    assert learning_rate(cfg, 10, 600.0) == pytest.approx(5e-4)  # past the horizon
+    flat = config(tmp_path, lr=1e-2)
+    assert learning_rate(flat, 0, 1e6) == 1e-2
+
+
+def test_curriculum_grows_the_sequence_over_half_the_schedule(tmp_path: Path) -> None:
+    from mepfrnn.train import sequence_steps
+
+    cfg = config(tmp_path, curriculum_steps=20, budget_minutes=10)
+    assert sequence_steps(cfg, 100, 0.0) == 20
+    assert sequence_steps(cfg, 100, 150.0) == 60  # a quarter through: half grown
+    assert sequence_steps(cfg, 100, 300.0) == 100
+    assert sequence_steps(config(tmp_path), 100, 0.0) == 100
+
+
+def test_cpu_budget_spans_resumes_and_is_recorded(tmp_path: Path, tiny_kinds) -> None:
+    out = tmp_path / "run"
+    cfg = config(tmp_path, epochs=10_000, budget_minutes=0.02, precision="bfloat16")
+    first = train(tiny.tiny_world(), "tiny", cfg, out, progress=False)
+    assert first.stop_reason == "budget" and first.epochs >= 1
+    info = read_run(out)
+    assert info.cpu_seconds is not None and info.cpu_seconds >= 0.02 * 60
+    lines = metrics(out)
+    assert all(line["cpu_seconds"] is not None for line in lines)
+    assert lines[0]["warmup_seconds"] is not None or len(lines) == 1
+    # Resuming a spent budget trains nothing more and says so.
+    again = train(tiny.tiny_world(), "tiny", cfg, out, resume=True, progress=False)
+    assert again.stop_reason == "budget" and again.epochs == first.epochs
+    model, manifest = load_checkpoint(out)
+    assert manifest.train_config["precision"] == "bfloat16"
+    assert model.precision == "bfloat16"  # inference runs as it was trained
+
+
+def test_fast_flag_sets_the_fast_recipe_and_explicit_flags_win(tmp_path: Path) -> None:
+    from mepfrnn.cli import build_parser
+    from mepfrnn.commands.train import cli_overrides
+    from mepfrnn.train import FAST_RECIPE
+
+    args = build_parser().parse_args(["train", "--fast", "--lr", "0.01"])
+    overrides = cli_overrides(args)
+    assert overrides["precision"] == FAST_RECIPE["precision"] == "bfloat16"
+    assert overrides["lr"] == "0.01"

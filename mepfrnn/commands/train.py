@@ -34,6 +34,7 @@ from mepfrnn.checkpoint import CHECKPOINTS_DIR, model_class
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.simulate import SimConfig
 from mepfrnn.train import (
+    FAST_RECIPE,
     LAST_NAME,
     EpochMetrics,
     TrainConfig,
@@ -62,6 +63,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument("--force", action="store_true", help="replace an existing run in --out")
     parser.add_argument("--half", action="store_true", help="store weights as float16 (--dtype)")
+    parser.add_argument(
+        "--fast",
+        action="store_true",
+        help="the fast recipe option (bfloat16, Adam, cosine lr with warm-up; see "
+        "docs/training.md); explicit flags still win",
+    )
     parser.add_argument("--recipe", type=Path, metavar="FILE", help="train every run of a recipe")
     parser.add_argument(
         "--model-args", metavar="JSON", help="model config overrides as a JSON object"
@@ -93,7 +100,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The TrainConfig fields given on the command line (strings; pydantic converts them)."""
-    overrides: dict[str, Any] = {}
+    overrides: dict[str, Any] = dict(FAST_RECIPE) if args.fast else {}
     for name in TrainConfig.model_fields:
         value = getattr(args, f"cfg_{name}", None)
         if value is not None:
@@ -300,6 +307,8 @@ def is_complete(job: Job) -> bool:
     info = read_run(job.out)
     if info.epoch >= job.config.epochs:
         return True
+    if job.config.budget_minutes is not None:
+        return (info.cpu_seconds or info.seconds) >= job.config.budget_minutes * 60.0
     return info.stop_reason == "budget" and info.train_config.get("minutes") == job.config.minutes
 
 

@@ -10,8 +10,9 @@ particle's hidden state with the same output head, so the app can draw their lat
 
 from __future__ import annotations
 
+import contextlib
 from abc import ABC, abstractmethod
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict
@@ -22,6 +23,7 @@ from mepfrnn.simulate import SimConfig
 from mepfrnn.world import World
 
 State = Any  # a model's recurrent state: a tensor or a tuple of tensors, batch-first
+Precision = Literal["float32", "bfloat16"]
 
 
 class ModelConfig(BaseModel):
@@ -55,6 +57,16 @@ class NeuralModel(nn.Module, ABC):
         self.register_buffer("input_mean", torch.zeros(3 + k))
         self.register_buffer("input_std", torch.ones(3 + k))
         self.generator: torch.Generator | None = None  # the model's sampling randomness
+        # The fused (compiled) step is the default; False runs the plain reference cell.
+        self.fused = True
+        # "bfloat16": matmuls in bfloat16 (autocast), state, weights and log-weights float32.
+        self.precision: Precision = "float32"
+
+    def precision_context(self) -> contextlib.AbstractContextManager:
+        """Autocast to bfloat16 matmuls when ``precision`` asks for it, else nothing."""
+        if self.precision == "bfloat16":
+            return torch.autocast(self.input_mean.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
 
     @property
     @abstractmethod

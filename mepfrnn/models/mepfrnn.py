@@ -38,6 +38,7 @@ import torch.nn.functional as F
 from pydantic import Field
 from torch import nn
 
+from mepfrnn.models.fused import Increment
 from mepfrnn.models.particle import ParticleConfig, ParticleGRU
 from mepfrnn.simulate import SimConfig
 from mepfrnn.world import World
@@ -94,6 +95,11 @@ class MePFRNN(ParticleGRU):
             return cell, F.linear(measurement, first.weight[:, self.hidden_size :], first.bias)
         return cell, self.weight_mlp(measurement).square()  # (B, T, 1), same for every particle
 
+    def increment_weights(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        if not self.weight_sees_hidden:
+            return None, None
+        return self.weight_mlp[0].weight[:, : self.hidden_size], self.weight_mlp[2].weight
+
     def weight_increment(self, hidden: torch.Tensor, weight_input: torch.Tensor) -> torch.Tensor:
         if not self.weight_sees_hidden:
             return weight_input  # (B, 1): broadcast over particles, cancelled by LogSumExp
@@ -107,3 +113,4 @@ class MePFRNNW(MePFRNN):
 
     kind: ClassVar[str] = "mepfrnn-w"
     weight_sees_hidden: ClassVar[bool] = True
+    increment_form: ClassVar[Increment] = "mlp"

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from abc import abstractmethod
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -31,6 +31,16 @@ from torch import nn
 
 from mepfrnn.filters.base import FilterOutput
 from mepfrnn.models.base import ModelConfig, NeuralModel, StepOutput
+from mepfrnn.models.fused import (
+    KEYS_PER_STEP,
+    CellOut,
+    CellParams,
+    Increment,
+    cell_function,
+    counter_normal,
+    counter_uniform,
+    outputs_function,
+)
 from mepfrnn.models.layers import PoseHead, pose_mean
 from mepfrnn.simulate import SimConfig
 from mepfrnn.world import World
@@ -76,6 +86,7 @@ class ParticleGRU(NeuralModel):
     the weight increment."""
 
     config: ParticleConfig
+    increment_form: ClassVar[Increment] = "constant"
 
     def __init__(self, config: ParticleConfig, world: World, sim: SimConfig, input_size: int):
         super().__init__(config, world, sim)
@@ -102,6 +113,12 @@ class ParticleGRU(NeuralModel):
     def weight_increment(self, hidden: torch.Tensor, weight_input: torch.Tensor) -> torch.Tensor:
         """Log-weight increment (B, K) or (B, 1) from the new hidden states (B, K, H) and one
         step's weight input (B, ...)."""
+
+    def increment_weights(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The weight model's particle-dependent layers for the fused step, in the form named
+        by ``increment_form``: none ("constant"), the hidden columns of one Linear ("linear"),
+        or the first layer's hidden columns and the last layer ("mlp")."""
+        return None, None
 
     def make_context(self) -> Any:
         """The per-batch constant carried in the state (None unless overridden)."""
@@ -145,35 +162,79 @@ class ParticleGRU(NeuralModel):
             norm = (scale[:, None], (bn.bias - bn.running_mean * scale)[:, None])
         return _Weights(self.gates.weight[:, :h], self.proposal.weight[:, :h], norm)
 
-    def _advance(
-        self, state: ParticleState, inputs: StepInputs, t: int, w: _Weights
+    def _cell_params(self) -> CellParams:
+        """The fused step's per-sequence tensors (BatchNorm folded in eval mode)."""
+        h, bn = self.hidden_size, self.batch_norm
+        if self.training:
+            norm_a, norm_b = bn.weight, bn.bias
+        else:
+            norm_a = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+            norm_b = bn.bias - bn.running_mean * norm_a
+        first, second = self.increment_weights()
+        return CellParams(
+            self.gates.weight[:, :h],
+            self.proposal.weight[:, :h],
+            norm_a,
+            norm_b,
+            bn.running_mean,
+            bn.running_var,
+            first,
+            second,
+            self.head.linear.weight,
+            self.head.linear.bias,
+        )
+
+    def _noise_keys(self, steps: int) -> torch.Tensor:
+        """The counter-based noise keys of ``steps`` steps, (T, 3) int32, from the generator."""
+        return torch.randint(
+            0,
+            2**31 - 1,
+            (steps, KEYS_PER_STEP),
+            generator=self.generator,
+            device=self._device(),
+            dtype=torch.int32,
+        )
+
+    def _advance_plain(
+        self,
+        state: ParticleState,
+        inputs: StepInputs,
+        t: int,
+        w: _Weights,
+        keys: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Step t of the cell and the soft resampling -> new hidden (B, K, H), log-weights."""
+        """Step t of the cell and the soft resampling, unfused, op by op with torch's own
+        modules: the reference the fused step is tested against (and the path with
+        ``fused = False``). Returns the new hidden (B, K, H) and log-weights."""
         h = state.hidden
+        batch, particles, size = h.shape
+        normal = counter_normal(keys, (batch, particles, size))
+        uniform = counter_uniform(keys, (batch, particles))
         z, r = torch.sigmoid(F.linear(h, w.gates) + inputs.gates[t]).chunk(2, -1)
         mu, sigma = (F.linear(r * h, w.proposal) + inputs.proposal[t]).chunk(2, -1)
-        noise = torch.randn(mu.shape, generator=self.generator, device=mu.device)
-        proposal = torch.addcmul(mu, F.softplus(sigma), noise)
+        proposal = torch.addcmul(mu, F.softplus(sigma), normal)
         if w.norm is None:
-            normalised = self.batch_norm(proposal)  # batch statistics
+            normalised = self.batch_norm(proposal)  # batch statistics, running stats updated
         else:
             normalised = torch.addcmul(w.norm[1], proposal, w.norm[0])  # running statistics
         new = torch.lerp(F.leaky_relu(normalised), h, z)  # (1 - z) * d + z * h
         logits = state.log_weights + self.weight_increment(new, inputs.weight[t])
-        return self._soft_resample(new, logits)
+        return self._soft_resample(new, logits, uniform)
 
     def _soft_resample(
-        self, hidden: torch.Tensor, logits: torch.Tensor
+        self, hidden: torch.Tensor, logits: torch.Tensor, uniform: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Normalise the log-weights (LogSumExp), draw K particles per trajectory from
-        q = alpha w + (1 - alpha) / K and reweight them by w / q (differentiable in w). All B*K
-        draws are one multinomial call and one index_select. The returned log-weights are
-        normalised only up to a per-trajectory constant: every use (the next step's softmax,
-        the outputs' log_softmax) is invariant to it, so the LogSumExp is not spent here."""
+        """Normalise the log-weights, draw K particles per trajectory from
+        q = alpha w + (1 - alpha) / K (inverse CDF of the given uniforms, one searchsorted for
+        all B*K draws) and reweight them by w / q (differentiable in w). The returned
+        log-weights are normalised only up to a per-trajectory constant: every use (the next
+        step's softmax, the outputs' log_softmax) is invariant to it."""
         batch, particles, size = hidden.shape
         weights = torch.softmax(logits, -1)
         q = torch.lerp(weights, self.uniform, 1.0 - self.alpha)  # alpha w + (1 - alpha) / K
-        index = torch.multinomial(q.detach(), particles, replacement=True, generator=self.generator)
+        cdf = torch.cumsum(q.detach(), -1)
+        target = (uniform * cdf[:, -1:]).contiguous()
+        index = torch.searchsorted(cdf, target, right=True).clamp_max(particles - 1)
         flat = (index + self._offsets(batch, particles, index.device)).view(-1)
         hidden = hidden.reshape(batch * particles, size).index_select(0, flat)
         # log(w / q), finite even where w underflows
@@ -188,33 +249,85 @@ class ParticleGRU(NeuralModel):
             self._offset_cache = cached
         return cached
 
+    def _run_fused(
+        self,
+        state: ParticleState,
+        inputs: StepInputs,
+        t: int,
+        params: CellParams,
+        keys: torch.Tensor,
+    ) -> CellOut:
+        """Step t through the fused cell; keeps BatchNorm's running statistics in step."""
+        out = cell_function(True)(
+            state.hidden,
+            state.log_weights,
+            inputs.gates[t],
+            inputs.proposal[t],
+            inputs.weight[t],
+            keys,
+            params,
+            self.alpha,
+            self.increment_form,
+            self.training,
+        )
+        if self.training:
+            bn = self.batch_norm
+            with torch.no_grad():
+                bn.running_mean.copy_(out.running_mean)
+                bn.running_var.copy_(out.running_var)
+                bn.num_batches_tracked.add_(1)
+        return out
+
     def step(
         self, state: ParticleState, motion: torch.Tensor, measurement: torch.Tensor
     ) -> tuple[ParticleState, StepOutput]:
         inputs = self.prepare(motion[:, None], measurement[:, None], state.context)
-        hidden, log_weights = self._advance(state, inputs, 0, self._hidden_weights())
-        particles = self.head(hidden)
-        log_weights = torch.log_softmax(log_weights, -1)
-        weights = log_weights.exp()
+        if self.fused:
+            with self.precision_context():
+                keys = self._noise_keys(1)[0]
+                out = self._run_fused(state, inputs, 0, self._cell_params(), keys)
+            particles, log_weights, weights, estimate = outputs_function(True)(
+                out.raw, out.log_weights, self.head.width, self.head.height
+            )
+            hidden = out.hidden
+        else:
+            keys = self._noise_keys(1)[0]
+            hidden, log_weights = self._advance_plain(
+                state, inputs, 0, self._hidden_weights(), keys
+            )
+            particles = self.head(hidden)
+            log_weights = torch.log_softmax(log_weights, -1)
+            weights = log_weights.exp()
+            estimate = pose_mean(particles, weights)
         return ParticleState(hidden, log_weights, state.context), StepOutput(
-            estimate=pose_mean(particles, weights), particles=particles, weights=weights
+            estimate=estimate, particles=particles, weights=weights
         )
 
     def forward(
         self, motions: torch.Tensor, measurements: torch.Tensor, keep_particles: bool = False
     ) -> FilterOutput:
         state = self.initial_state(motions.shape[0])
-        inputs = self.prepare(motions, measurements, state.context)
-        weights = self._hidden_weights()
-        head = self.head.linear
         raws, log_weights = [], []
-        for t in range(motions.shape[1]):
-            hidden, logw = self._advance(state, inputs, t, weights)
-            state = ParticleState(hidden, logw, state.context)
-            raws.append(F.linear(hidden, head.weight, head.bias))
-            log_weights.append(logw)
-        particles = self.head.decode(torch.stack(raws, 1))  # (B, T, K, 3)
-        normalised = torch.softmax(torch.stack(log_weights, 1), -1)  # (B, T, K)
+        with self.precision_context():
+            inputs = self.prepare(motions, measurements, state.context)
+            keys = self._noise_keys(motions.shape[1]).unbind(0)
+            if self.fused:
+                params = self._cell_params()
+                for t in range(motions.shape[1]):
+                    out = self._run_fused(state, inputs, t, params, keys[t])
+                    state = ParticleState(out.hidden, out.log_weights, state.context)
+                    raws.append(out.raw)
+                    log_weights.append(out.log_weights)
+            else:
+                weights = self._hidden_weights()
+                head = self.head.linear
+                for t in range(motions.shape[1]):
+                    hidden, logw = self._advance_plain(state, inputs, t, weights, keys[t])
+                    state = ParticleState(hidden, logw, state.context)
+                    raws.append(F.linear(hidden, head.weight, head.bias))
+                    log_weights.append(logw)
+        particles = self.head.decode(torch.stack(raws, 1).float())  # (B, T, K, 3)
+        normalised = torch.softmax(torch.stack(log_weights, 1).float(), -1)  # (B, T, K)
         estimates = pose_mean(particles, normalised)
         if not keep_particles:
             return FilterOutput(estimates)

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from pydantic import Field
 from torch import nn
 
+from mepfrnn.models.fused import Increment
 from mepfrnn.models.layers import MapInputEncoder
 from mepfrnn.models.particle import ParticleConfig, ParticleGRU
 from mepfrnn.simulate import SimConfig
@@ -51,6 +52,7 @@ class PFRNN(ParticleGRU):
     kind: ClassVar[str] = "pfrnn"
     loss_name: ClassVar[str] = "wmse"
     world_specific: ClassVar[bool] = True
+    increment_form: ClassVar[Increment] = "linear"
     Config: ClassVar[type[PFRNNConfig]] = PFRNNConfig
 
     config: PFRNNConfig
@@ -80,6 +82,9 @@ class PFRNN(ParticleGRU):
         motion = F.leaky_relu(self.motion_extractor(embedded))
         weight = self.observation.weight[:, self.hidden_size :]
         return motion, F.linear(observed, weight, self.observation.bias)  # (B, T, 1)
+
+    def increment_weights(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        return self.observation.weight[:, : self.hidden_size], None
 
     def weight_increment(self, hidden: torch.Tensor, weight_input: torch.Tensor) -> torch.Tensor:
         own = F.linear(hidden, self.observation.weight[:, : self.hidden_size]).squeeze(-1)

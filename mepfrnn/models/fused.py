@@ -1,0 +1,198 @@
+"""The fused particle-GRU step: one free function that ``torch.compile`` turns into a few C++
+kernels (forward and backward), shared by every particle model and every model instance.
+
+Why a free function: compiling a bound method guards on the module instance, so every new model
+(each lab tab, each evaluated checkpoint) would compile again and soon hit dynamo's recompile
+limit. Here the graph depends only on tensor shapes and dtypes and on three static choices (the
+weight-increment form, training or eval BatchNorm, whether the head runs), so one compiled
+artefact serves every instance; inductor's on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default
+under the system temp folder) makes later processes skip most of the compile.
+
+Randomness is counter-based: each step gets three random 31-bit keys from the model's
+generator, and every noise value is a hash of (key, element index) (:func:`counter_uniform`,
+:func:`counter_normal`), computed inside the fused kernel. Why: on this machine torch's
+mt19937 ``randn`` costs about 4 ns per value, more than the whole fused cell, while the hash
+fuses into the kernel that uses the noise. The plain cell
+(:meth:`mepfrnn.models.particle.ParticleGRU._advance_plain`, the test oracle) calls the same
+functions eagerly, so given the same keys both see the same noise. Resampling is multinomial
+by inverse CDF: ancestor = number of cumulative probabilities at or below ``u * total``; the
+oracle uses ``torch.searchsorted`` for the same draw.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from typing import Literal, NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+from mepfrnn.models.layers import decode_pose, pose_mean
+
+Increment = Literal["constant", "linear", "mlp"]
+BN_EPS = 1e-5
+BN_MOMENTUM = 0.1
+
+
+KEYS_PER_STEP = 3  # multiplier, proposal-noise offset, resampling offset
+
+
+def _mix32(v: torch.Tensor) -> torch.Tensor:
+    """The "lowbias32" integer hash (Wellons) on int32, wrapping multiplies; the shifts are
+    masked to act as logical (unsigned) shifts."""
+    v = v ^ ((v >> 16) & 0xFFFF)
+    v = v * 0x7FEB352D
+    v = v ^ ((v >> 15) & 0x1FFFF)
+    v = v * -0x7B935975  # 0x846CA68B as a signed 32-bit value
+    return v ^ ((v >> 16) & 0xFFFF)
+
+
+def counter_bits(keys: torch.Tensor, offset: torch.Tensor, count: int) -> torch.Tensor:
+    """``count`` pseudo-random 32-bit words (int32) for element indices 0..count-1: the hash of
+    ``index * odd multiplier + offset``, a bijection of the index for every key."""
+    index = torch.arange(count, device=keys.device, dtype=torch.int32)
+    return _mix32(index * (keys[0] | 1) + offset)
+
+
+def counter_uniform(keys: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+    """Uniforms in [0, 1) of ``shape`` (24-bit resolution) from a step's keys."""
+    bits = counter_bits(keys, keys[2], math.prod(shape))
+    return (((bits >> 8) & 0xFFFFFF).float() * (1.0 / 2**24)).view(shape)
+
+
+def counter_normal(keys: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+    """Standard normals of ``shape`` from a step's keys: Box-Muller on the two 16-bit halves of
+    one hash (tails cut at 4.8 sigma, which a learned proposal never misses)."""
+    bits = counter_bits(keys, keys[1], math.prod(shape))
+    high = ((bits >> 16) & 0xFFFF).float()
+    low = (bits & 0xFFFF).float()
+    radius = high.add(0.5).mul(1.0 / 2**16).log().mul(-2.0).sqrt()
+    return (radius * torch.cos(low * (2.0 * math.pi / 2**16))).view(shape)
+
+
+class CellParams(NamedTuple):
+    """The per-sequence tensors of the cell (see :func:`cell_step`)."""
+
+    gates: torch.Tensor  # (2H, H) hidden columns of the z/r Linear
+    proposal: torch.Tensor  # (2H, H) hidden columns of the mu/Sigma Linear
+    norm_a: torch.Tensor  # (K,) BatchNorm weight (training) or folded scale (eval)
+    norm_b: torch.Tensor  # (K,) BatchNorm bias (training) or folded shift (eval)
+    running_mean: torch.Tensor  # (K,) BatchNorm running mean (training: updated functionally)
+    running_var: torch.Tensor  # (K,)
+    increment_1: torch.Tensor | None  # hidden columns of the weight model's first layer
+    increment_2: torch.Tensor | None  # the weight MLP's last layer (mlp form only)
+    head_weight: torch.Tensor  # (3, H)
+    head_bias: torch.Tensor  # (3,)
+
+
+class CellOut(NamedTuple):
+    hidden: torch.Tensor  # (B, K, H) after resampling
+    log_weights: torch.Tensor  # (B, K), normalised up to a per-trajectory constant
+    raw: torch.Tensor  # (B, K, 3) head outputs of the resampled particles
+    running_mean: torch.Tensor  # (K,) updated (training) or unchanged (eval)
+    running_var: torch.Tensor
+
+
+def cell_step(
+    hidden: torch.Tensor,
+    log_weights: torch.Tensor,
+    gates_in: torch.Tensor,
+    proposal_in: torch.Tensor,
+    weight_in: torch.Tensor,
+    keys: torch.Tensor,
+    p: CellParams,
+    alpha: float,
+    increment: Increment,
+    training: bool,
+) -> CellOut:
+    """One step of the particle GRU cell and its soft resampling, written for fusion.
+
+    Under bfloat16 autocast only the matmuls run in bfloat16: each product is cast back at
+    once (the cast fuses into the next kernel), so state and log-weights stay float32.
+
+    ``gates_in``/``proposal_in`` (B, 1, 2H) are the input parts of the two Linears (bias
+    included), ``weight_in`` the weight model's per-step input, ``keys`` (3,) int32 the step's
+    noise keys. Training BatchNorm uses the batch statistics over
+    (B, H) per particle slot and returns the updated running statistics (momentum 0.1, unbiased
+    variance, as ``nn.BatchNorm1d``); eval mode applies ``norm_a * x + norm_b``.
+    """
+    batch, particles, size = hidden.shape
+    z, r = torch.sigmoid(F.linear(hidden, p.gates).float() + gates_in).chunk(2, -1)
+    mu, sigma = (F.linear(r * hidden, p.proposal).float() + proposal_in).chunk(2, -1)
+    proposal = mu + F.softplus(sigma) * counter_normal(keys, mu.shape)
+    running_mean, running_var = p.running_mean, p.running_var
+    if training:
+        # Two-stage reductions (over H, then over B) vectorise on the contiguous axis.
+        mean = proposal.mean(2, keepdim=True).mean(0, keepdim=True)  # (1, K, 1)
+        centred = proposal - mean
+        var = (centred * centred).mean(2, keepdim=True).mean(0, keepdim=True)
+        normalised = centred * torch.rsqrt(var + BN_EPS) * p.norm_a[:, None] + p.norm_b[:, None]
+        count = batch * size
+        unbiased = var.detach().view(-1) * (count / max(count - 1, 1))
+        running_mean = torch.lerp(running_mean, mean.detach().view(-1), BN_MOMENTUM)
+        running_var = torch.lerp(running_var, unbiased, BN_MOMENTUM)
+    else:
+        normalised = proposal * p.norm_a[:, None] + p.norm_b[:, None]
+    new = torch.lerp(F.leaky_relu(normalised), hidden, z)  # (1 - z) * d + z * h
+    if increment == "constant":
+        logits = log_weights + weight_in  # (B, 1)
+    elif increment == "linear":
+        assert p.increment_1 is not None
+        logits = log_weights + F.linear(new, p.increment_1).float().squeeze(-1) + weight_in
+    else:
+        assert p.increment_1 is not None and p.increment_2 is not None
+        pre = F.linear(new, p.increment_1).float() + weight_in.unsqueeze(1)
+        out = F.linear(F.leaky_relu(pre, 0.1), p.increment_2).float()
+        logits = log_weights + out.squeeze(-1).square()
+    # Soft resampling: q = alpha w + (1 - alpha) / K, ancestors by inverse CDF of q.
+    log_w = torch.log_softmax(logits, -1)
+    q = alpha * log_w.exp() + (1.0 - alpha) / particles
+    cdf = torch.cumsum(q.detach(), -1)
+    target = counter_uniform(keys, (batch, particles)) * cdf[:, -1:]
+    index = (cdf.unsqueeze(1) <= target.unsqueeze(2)).sum(-1).clamp_max(particles - 1)
+    resampled = new.gather(1, index.unsqueeze(-1).expand(batch, particles, size))
+    log_ratio = (log_w - q.log()).gather(1, index)  # log(w / q), finite where w underflows
+    raw = F.linear(resampled, p.head_weight, p.head_bias).float()
+    return CellOut(resampled, log_ratio, raw, running_mean, running_var)
+
+
+def step_outputs(
+    raw: torch.Tensor, log_weights: torch.Tensor, width: float, height: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Head outputs (B, K, 3) and log-weights -> particles, normalised log-weights, weights and
+    the weighted mean pose (the streaming step's outputs, fused with the cell's)."""
+    particles = decode_pose(raw, width, height)
+    normalised = torch.log_softmax(log_weights, -1)
+    weights = normalised.exp()
+    return particles, normalised, weights, pose_mean(particles, weights)
+
+
+def compile_enabled() -> bool:
+    """Fusion is on unless ``MEPFRNN_COMPILE=0`` (then the fused code runs eagerly)."""
+    return os.environ.get("MEPFRNN_COMPILE", "1") != "0"
+
+
+_COMPILED: dict[str, Callable] = {}
+
+
+def compiled(name: str) -> Callable:
+    """The compiled version of ``cell_step`` or ``step_outputs`` (built on first use)."""
+    if name not in _COMPILED:
+        import torch._dynamo
+
+        # Batch sizes differ (training, the tail batch, validation, the lab's batch 1) and so
+        # do precisions and modes: room for all of them before dynamo gives up on a frame.
+        torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 64)
+        function = {"cell_step": cell_step, "step_outputs": step_outputs}[name]
+        _COMPILED[name] = torch.compile(function, dynamic=False)
+    return _COMPILED[name]
+
+
+def cell_function(fused: bool) -> Callable[..., CellOut]:
+    return compiled("cell_step") if fused and compile_enabled() else cell_step
+
+
+def outputs_function(fused: bool) -> Callable:
+    return compiled("step_outputs") if fused and compile_enabled() else step_outputs

@@ -1,0 +1,152 @@
+"""The fused (compiled) particle step against the plain reference cell: same weights, same noise
+keys -> the same forward, gradients, BatchNorm statistics, eval-mode folding and resampling."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from mepfrnn.metrics import LOSSES
+from mepfrnn.models import build_model
+from mepfrnn.models.fused import compile_enabled, counter_normal, counter_uniform
+from mepfrnn.models.particle import ParticleGRU
+from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.world import World, get_world
+
+SIM = SimConfig(steps=6)
+PARTICLE_KINDS = ["mepfrnn", "mepfrnn-w", "pfrnn"]
+
+
+@pytest.fixture(autouse=True)
+def compiled_step(monkeypatch: pytest.MonkeyPatch) -> None:
+    """These tests are about the compiled kernels: compile even where the suite does not."""
+    monkeypatch.setenv("MEPFRNN_COMPILE", "1")
+    assert compile_enabled()
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    return get_world("world10")
+
+
+def pair(kind: str, world: World) -> tuple[ParticleGRU, ParticleGRU]:
+    """A fused model and a plain copy with the same weights and normalisation."""
+    torch.manual_seed(0)
+    fused = build_model(kind, world, SIM)
+    data = simulate(world, 16, SIM, seed=5)
+    inputs = torch.cat([data.motions, data.measurements], -1).reshape(-1, 8)
+    fused.set_normalization(inputs.mean(0), inputs.std(0))
+    plain = copy.deepcopy(fused)
+    plain.fused = False
+    assert isinstance(fused, ParticleGRU) and isinstance(plain, ParticleGRU)
+    return fused, plain
+
+
+def seeded(model: ParticleGRU, seed: int) -> ParticleGRU:
+    model.generator = torch.Generator().manual_seed(seed)
+    return model
+
+
+@pytest.mark.parametrize("kind", PARTICLE_KINDS)
+def test_training_forward_and_gradients_match_the_plain_cell(kind: str, world: World) -> None:
+    fused, plain = pair(kind, world)
+    data = simulate(world, 5, SIM, seed=1)
+    grads = []
+    outs = []
+    for model in (fused, plain):
+        seeded(model, 3).train()
+        out = model(data.motions, data.measurements, keep_particles=True)
+        LOSSES[model.loss_name](out.estimates, data.states).backward()
+        outs.append(out)
+        grads.append({n: p.grad for n, p in model.named_parameters() if p.grad is not None})
+    torch.testing.assert_close(outs[0].estimates, outs[1].estimates, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(outs[0].particles, outs[1].particles, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(outs[0].weights, outs[1].weights, atol=1e-5, rtol=1e-4)
+    assert grads[0].keys() == grads[1].keys()
+    moved = 0
+    for name, grad in grads[1].items():
+        torch.testing.assert_close(grads[0][name], grad, atol=1e-5, rtol=1e-3, msg=name)
+        moved += int(grad.abs().max() > 1e-4)
+    assert moved >= 5  # the comparison is not between zeros
+    for buffer in ("running_mean", "running_var", "num_batches_tracked"):
+        torch.testing.assert_close(
+            getattr(fused.batch_norm, buffer), getattr(plain.batch_norm, buffer), msg=buffer
+        )
+    assert int(plain.batch_norm.num_batches_tracked) == SIM.steps  # one update per step
+
+
+@pytest.mark.parametrize("kind", PARTICLE_KINDS)
+def test_eval_mode_and_streaming_match_the_plain_cell(kind: str, world: World) -> None:
+    fused, plain = pair(kind, world)
+    with torch.no_grad():  # running statistics far from (0, 1), so the folding matters
+        for model in (fused, plain):
+            model.batch_norm.running_mean.uniform_(
+                -1, 1, generator=torch.Generator().manual_seed(0)
+            )
+            model.batch_norm.running_var.uniform_(
+                0.5, 2, generator=torch.Generator().manual_seed(1)
+            )
+    data = simulate(world, 4, SIM, seed=2)
+    with torch.no_grad():
+        whole = [
+            seeded(m, 9).eval()(data.motions, data.measurements).estimates for m in (fused, plain)
+        ]
+        torch.testing.assert_close(whole[0], whole[1], atol=1e-5, rtol=1e-4)
+        streams = []
+        for model in (fused, plain):
+            seeded(model, 11)
+            state = model.initial_state(2)
+            for t in range(SIM.steps):
+                state, out = model.step(state, data.motions[:2, t], data.measurements[:2, t])
+            streams.append((state.hidden, out.estimate, out.weights))
+    for a, b in zip(*streams, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
+def test_resampling_picks_the_same_ancestors_as_searchsorted() -> None:
+    """The fused step's compare-and-count inverse CDF against the oracle's searchsorted,
+    including uniforms that land exactly on a cumulative probability."""
+    from mepfrnn.models.fused import cell_step  # noqa: F401  (the function under test uses it)
+
+    torch.manual_seed(0)
+    q = torch.softmax(torch.randn(64, 30) * 3, -1)
+    cdf = torch.cumsum(q, -1)
+    target = torch.rand(64, 30) * cdf[:, -1:]
+    target[:, 0] = cdf[:, 4]  # exactly on a boundary
+    target[:, 1] = 0.0
+    counted = (cdf.unsqueeze(1) <= target.unsqueeze(2)).sum(-1).clamp_max(29)
+    searched = torch.searchsorted(cdf, target.contiguous(), right=True).clamp_max(29)
+    assert torch.equal(counted, searched)
+
+
+def test_counter_noise_is_standard_and_the_same_compiled_or_not() -> None:
+    keys = torch.tensor([12345, 678, 91011], dtype=torch.int32)
+    normal = counter_normal(keys, (200, 30, 64))
+    assert abs(float(normal.mean())) < 0.01 and abs(float(normal.std()) - 1) < 0.01
+    assert abs(float((normal**4).mean()) - 3) < 0.05  # Gaussian kurtosis
+    uniform = counter_uniform(keys, (300, 30))
+    assert 0 <= float(uniform.min()) and float(uniform.max()) < 1
+    assert abs(float(uniform.mean()) - 0.5) < 0.01
+    other = counter_normal(keys + torch.tensor([0, 1, 0], dtype=torch.int32), (200, 30, 64))
+    assert abs(float((normal * other).mean())) < 0.01  # a new key is fresh noise
+    compiled = torch.compile(counter_normal, dynamic=False)(keys, (200, 30, 64))
+    torch.testing.assert_close(compiled, normal, atol=1e-5, rtol=1e-5)
+
+
+def test_bfloat16_keeps_float32_state_and_stays_close(world: World) -> None:
+    fused, _ = pair("mepfrnn-w", world)
+    data = simulate(world, 4, SIM, seed=3)
+    with torch.no_grad():
+        reference = seeded(fused, 1).eval()(data.motions, data.measurements, keep_particles=True)
+        fused.precision = "bfloat16"
+        half = seeded(fused, 1)(data.motions, data.measurements, keep_particles=True)
+        state = fused.initial_state(2)
+        with fused.precision_context():
+            state, _ = fused.step(state, data.motions[:2, 0], data.measurements[:2, 0])
+    assert half.estimates.dtype == half.weights.dtype == torch.float32
+    assert state.hidden.dtype == state.log_weights.dtype == torch.float32
+    # bfloat16 has 8 mantissa bits: close, not equal, in world units on a 10x10 map
+    assert float((half.estimates - reference.estimates)[..., :2].abs().max()) < 0.5
+    assert not torch.equal(half.estimates, reference.estimates)
