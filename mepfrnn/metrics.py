@@ -3,8 +3,10 @@
 * ``mse_c``: per trajectory, the mean over steps of the squared xy error (the paper's MSE_c).
 * ``fse``: per trajectory, the Euclidean xy error at the final step (final-step error, in world
   units).
-* ``wmse``: xy MSE + beta * squared heading difference (difference wrapped to (-pi, pi]), the
-  baselines' training loss.
+* ``wmse``: xy MSE + beta * squared heading difference, NOT wrapped: the paper's wMSE, the
+  baselines' training loss. Its seam at +-pi (a tiny angular error can cost (2 pi)^2) is the
+  paper's argument for mePFRNN's loss L.
+* ``wmse_wrapped``: the same with the difference wrapped to (-pi, pi] (an option, not the paper).
 * ``loss_l``: xy MSE + beta * [(sin a - sin a*)^2 + (cos a - cos a*)^2], mePFRNN's loss L.
 """
 
@@ -36,7 +38,16 @@ def fse(estimates: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
 
 
 def wmse(estimates: torch.Tensor, truth: torch.Tensor, beta: float = DEFAULT_BETA) -> torch.Tensor:
-    """Weighted MSE (scalar): xy MSE plus beta times the squared wrapped heading error."""
+    """The paper's weighted MSE (scalar): xy MSE plus beta times the squared heading difference,
+    unwrapped."""
+    heading = (estimates[..., 2] - truth[..., 2]) ** 2
+    return (squared_xy_error(estimates, truth) + beta * heading).mean()
+
+
+def wmse_wrapped(
+    estimates: torch.Tensor, truth: torch.Tensor, beta: float = DEFAULT_BETA
+) -> torch.Tensor:
+    """Weighted MSE (scalar) with the heading difference wrapped to (-pi, pi]."""
     heading = wrap_angle(estimates[..., 2] - truth[..., 2]) ** 2
     return (squared_xy_error(estimates, truth) + beta * heading).mean()
 
@@ -50,4 +61,4 @@ def loss_l(
     return (squared_xy_error(estimates, truth) + beta * heading).mean()
 
 
-LOSSES = {"wmse": wmse, "loss_l": loss_l}
+LOSSES = {"wmse": wmse, "wmse_wrapped": wmse_wrapped, "loss_l": loss_l}

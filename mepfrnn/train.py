@@ -82,6 +82,11 @@ class TrainConfig(BaseModel):
         1.0, gt=0, description="max global gradient norm (None: no clipping)"
     )
     beta: float = Field(0.1, ge=0, description="heading weight in the loss")
+    loss: Literal["wmse", "wmse_wrapped", "loss_l"] | None = Field(
+        None,
+        description="training loss (None: the model's own, as the paper: loss_l for mePFRNN, "
+        "the unwrapped wmse for the baselines)",
+    )
     seed: int = Field(0, description="model initialisation, shuffling and validation sampling")
     device: str = Field("cpu", description="torch device, e.g. cpu or cuda")
     threads: int | None = Field(None, gt=0, description="torch CPU threads (None: torch default)")
@@ -452,7 +457,7 @@ def train(
         torch.set_rng_state(state["rng"])
         best = _resume_best(out_dir, kind, state.get("best"))
 
-    loss_fn = LOSSES[cls.loss_name]
+    loss_fn = LOSSES[config.loss or cls.loss_name]
     budget = config.minutes * 60.0 if config.minutes is not None else None
 
     def cpu_budget_spent() -> bool:

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mepfrnn.geometry import circular_mean, wrap_angle
-from mepfrnn.metrics import DEFAULT_BETA, LOSSES, fse, loss_l, mse_c, wmse
+from mepfrnn.metrics import DEFAULT_BETA, fse, loss_l, mse_c, wmse, wmse_wrapped
 
 PI = math.pi
 
@@ -48,13 +48,20 @@ def test_fse_is_the_final_step_distance() -> None:
     assert fse(estimates, truth).tolist() == pytest.approx([5.0, 0.0])
 
 
-def test_wmse_wraps_the_heading_difference() -> None:
+def test_wmse_wrapped_wraps_the_heading_difference() -> None:
     estimates, truth = example()
     # squared xy per step: 1, 25, 0, 0; wrapped heading diff at (0, 1) is -0.2 -> 0.04
     expected = (1 + 25 + DEFAULT_BETA * 0.04) / 4
-    assert wmse(estimates, truth).item() == pytest.approx(expected)
-    # without the wrap the heading term would be (2 pi - 0.2)^2 ~ 36.99: far from this
-    assert wmse(estimates, truth, beta=1.0).item() == pytest.approx((26 + 0.04) / 4)
+    assert wmse_wrapped(estimates, truth).item() == pytest.approx(expected)
+    assert wmse_wrapped(estimates, truth, beta=1.0).item() == pytest.approx((26 + 0.04) / 4)
+    assert wmse_wrapped(estimates, truth, beta=0.0).item() == pytest.approx(26 / 4)
+
+
+def test_paper_wmse_does_not_wrap() -> None:
+    estimates, truth = example()
+    # the same pair seen by the paper's wMSE: (2 pi - 0.2)^2, the seam loss L avoids
+    seam = (2 * PI - 0.2) ** 2
+    assert wmse(estimates, truth, beta=1.0).item() == pytest.approx((26 + seam) / 4)
     assert wmse(estimates, truth, beta=0.0).item() == pytest.approx(26 / 4)
 
 
@@ -72,10 +79,10 @@ def test_heading_terms_agree_for_small_errors() -> None:
     estimates = torch.tensor([[[0.0, 0.0, PI - 0.005]]], dtype=torch.float64)
     truth = torch.tensor([[[0.0, 0.0, -PI + 0.005]]], dtype=torch.float64)
     assert loss_l(estimates, truth, beta=1.0).item() == pytest.approx(1e-4, rel=1e-4)
-    assert wmse(estimates, truth, beta=1.0).item() == pytest.approx(1e-4, rel=1e-6)
+    assert wmse_wrapped(estimates, truth, beta=1.0).item() == pytest.approx(1e-4, rel=1e-6)
 
 
-@pytest.mark.parametrize("metric", [mse_c, fse, wmse, loss_l])
+@pytest.mark.parametrize("metric", [mse_c, fse, wmse, wmse_wrapped, loss_l])
 def test_metrics_are_differentiable(metric) -> None:
     torch.manual_seed(0)
     estimates = torch.randn(3, 4, 3, dtype=torch.float64, requires_grad=True)
@@ -88,10 +95,6 @@ def test_fse_gradient_is_finite_at_zero_error() -> None:
     estimates.requires_grad_(True)
     fse(estimates, truth).sum().backward()
     assert bool(torch.isfinite(estimates.grad).all())
-
-
-def test_losses_registry() -> None:
-    assert LOSSES == {"wmse": wmse, "loss_l": loss_l}
 
 
 def test_wrap_angle_range_and_circular_mean() -> None:

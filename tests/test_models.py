@@ -104,11 +104,22 @@ def test_pfrnn_parameter_count_grows_with_world_size() -> None:
 def test_gru_baselines_are_sized_against_pfrnn(name: str) -> None:
     world = get_world(name)
     pfrnn = count_parameters(make("pfrnn", world))
-    heavy = build_model("heavygru", world, SIM)
+    heavy = build_model("heavygru", world, SIM, {"sizing": "text"})
     ensemble = build_model("ensemblegru", world, SIM)
     assert abs(count_parameters(heavy) / (30 * pfrnn) - 1) < 0.01
     assert abs(count_parameters(ensemble) / pfrnn - 1) < 0.1
     assert ensemble.num_particles == 30 and heavy.num_particles == 1
+
+
+def test_heavygru_matches_the_paper_table_by_default() -> None:
+    from mepfrnn.models.gru import TABLE1_HEAVYGRU_PARAMETERS, HeavyGRUConfig
+
+    for name, count in TABLE1_HEAVYGRU_PARAMETERS.items():
+        heavy = build_model("heavygru", get_world(name), SIM)
+        assert abs(count_parameters(heavy) / count - 1) < 0.002, name
+    # a config saved before the sizing option existed keeps the text's rule
+    assert HeavyGRUConfig(hidden=None, parameter_factor=30.0).sizing == "text"
+    assert HeavyGRUConfig().sizing == "table1"
 
 
 def test_too_small_world_for_the_map_encoder_is_a_clear_error() -> None:

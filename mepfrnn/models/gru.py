@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar, Literal, NamedTuple
 
 import torch
-from pydantic import Field
+from pydantic import Field, model_validator
 from torch import nn
 
 from mepfrnn.filters.base import FilterOutput
@@ -62,10 +62,33 @@ class GRUConfig(ModelConfig):
     motion_embedding: int = Field(32, ge=1, le=4096)
 
 
+# HeavyGRU's parameter counts in the paper's Table 1 (the figures its results come from); its
+# text says K x PFRNN's instead (2.99 M / 6.42 M / 13.5 M / 8.76 M here), kept as sizing "text".
+TABLE1_HEAVYGRU_PARAMETERS = {
+    "world10": 2_453_239,
+    "world18": 2_682_615,
+    "world27": 3_169_367,
+    "labyrinth": 2_838_263,
+}
+
+
 class HeavyGRUConfig(GRUConfig):
-    parameter_factor: float = Field(
-        30.0, gt=0.0, le=1000.0, description="target parameters / PFRNN's on the world"
+    sizing: Literal["table1", "text"] = Field(
+        "table1",
+        description="table1: the paper's Table 1 count on its four worlds (text rule elsewhere); "
+        "text: parameter_factor x PFRNN's parameters",
     )
+    parameter_factor: float = Field(
+        30.0, gt=0.0, le=1000.0, description="target parameters / PFRNN's on the world (text)"
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _older_manifests_used_the_text(cls, data: Any) -> Any:
+        """Configs saved before ``sizing`` existed were sized by the text's rule."""
+        if isinstance(data, dict) and data and "sizing" not in data:
+            return {**data, "sizing": "text"}
+        return data
 
 
 class EnsembleGRUConfig(GRUConfig):
@@ -110,7 +133,11 @@ class _MapGRU(NeuralModel):
     ) -> int:
         if config.hidden is not None:
             return config.hidden
-        target = config.parameter_factor * _pfrnn_parameters(config, world, sim)
+        table1 = TABLE1_HEAVYGRU_PARAMETERS.get(world.name)
+        if getattr(config, "sizing", "text") == "table1" and table1 is not None:
+            target: float = table1
+        else:
+            target = config.parameter_factor * _pfrnn_parameters(config, world, sim)
         fixed = count_parameters(self.encoder)
         inputs = self.encoder.out_features
         return fit_size(lambda h: fixed + copies * gru_parameters(inputs, h), target)
