@@ -12,7 +12,16 @@ import sys
 
 from mepfrnn.errors import MepfrnnError
 
-COMMANDS = ["worlds", "simulate", "train", "failures", "serve", "evaluate", "bench"]
+COMMANDS = [
+    "worlds",
+    "simulate",
+    "train",
+    "convergence",
+    "failures",
+    "serve",
+    "evaluate",
+    "bench",
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -37,9 +37,21 @@ class Curve:
     dashed: bool = False
 
 
-def plot_error_curves(curves: Sequence[Curve], path: Path, title: str) -> None:
-    """Mean xy error against the time step, one line per curve, log y axis; written atomically
-    to ``path`` (PNG)."""
+@dataclass(frozen=True)
+class Series:
+    """One line of a plot with its own x values."""
+
+    label: str
+    x: Sequence[float]
+    y: Sequence[float]
+    color: tuple[int, int, int]
+    dashed: bool = False
+
+
+def plot_lines(
+    series: Sequence[Series], path: Path, title: str, xlabel: str, ylabel: str, log_y: bool = True
+) -> None:
+    """Lines of ``series`` on one axes, written atomically to ``path`` (PNG)."""
     require_matplotlib()
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -47,19 +59,20 @@ def plot_error_curves(curves: Sequence[Curve], path: Path, title: str) -> None:
     figure = Figure(figsize=(8, 4.8), dpi=100)
     FigureCanvasAgg(figure)
     axes = figure.subplots()
-    for curve in curves:
-        steps = range(1, len(curve.values) + 1)
+    for line in series:
         axes.plot(
-            steps,
-            list(curve.values),
-            label=curve.label,
-            color=tuple(c / 255 for c in curve.color),
-            linestyle="--" if curve.dashed else "-",
+            list(line.x),
+            list(line.y),
+            label=line.label,
+            color=tuple(c / 255 for c in line.color),
+            linestyle="--" if line.dashed else "-",
             linewidth=1.6,
+            marker="." if len(line.x) < 40 else None,
         )
-    axes.set_yscale("log")
-    axes.set_xlabel("time step")
-    axes.set_ylabel("mean xy error (world units, log scale)")
+    if log_y:
+        axes.set_yscale("log")
+    axes.set_xlabel(xlabel)
+    axes.set_ylabel(ylabel)
     axes.set_title(title)
     axes.grid(True, which="both", alpha=0.3)
     axes.legend(fontsize=8, ncol=2)
@@ -74,3 +87,12 @@ def plot_error_curves(curves: Sequence[Curve], path: Path, title: str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def plot_error_curves(curves: Sequence[Curve], path: Path, title: str) -> None:
+    """Mean xy error against the time step, one line per curve, log y axis; written atomically
+    to ``path`` (PNG)."""
+    series = [
+        Series(c.label, range(1, len(c.values) + 1), c.values, c.color, c.dashed) for c in curves
+    ]
+    plot_lines(series, path, title, "time step", "mean xy error (world units, log scale)")

@@ -172,6 +172,21 @@ class EpochMetrics(BaseModel):
     sequence_steps: int | None = None  # trajectory steps trained on (curriculum)
 
 
+def read_metrics(path: Path) -> list[EpochMetrics]:
+    """The epochs logged in a ``metrics.jsonl`` (a missing file: none; a torn or foreign line,
+    e.g. the last one after a kill, is skipped)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    lines: list[EpochMetrics] = []
+    for text in path.read_text(errors="replace").splitlines():
+        try:
+            lines.append(EpochMetrics.model_validate_json(text))
+        except ValidationError:
+            continue
+    return lines
+
+
 @dataclass
 class TrainResult:
     """How a run ended."""
@@ -607,6 +622,7 @@ def train(
 
 __all__ = [
     "EpochMetrics",
+    "read_metrics",
     "RunInfo",
     "TrainConfig",
     "TrainResult",

@@ -150,3 +150,26 @@ def test_bfloat16_keeps_float32_state_and_stays_close(world: World) -> None:
     # bfloat16 has 8 mantissa bits: close, not equal, in world units on a 10x10 map
     assert float((half.estimates - reference.estimates)[..., :2].abs().max()) < 0.5
     assert not torch.equal(half.estimates, reference.estimates)
+
+
+def test_soft_resampling_reweights_each_ancestor_by_w_over_q(world: World) -> None:
+    """The resampled log-weight of a particle is log w_j - log q_j of its ancestor j, with
+    q = alpha w + (1 - alpha) / K: the correction that keeps soft resampling unbiased."""
+    _, plain = pair("mepfrnn", world)
+    batch, k = 6, plain.num_particles
+    marker = torch.arange(k, dtype=torch.float32).view(1, k, 1).expand(batch, k, 4)
+    logits = torch.randn(batch, k, generator=torch.Generator().manual_seed(0)) * 2
+    uniform = torch.rand(batch, k, generator=torch.Generator().manual_seed(1))
+    hidden, log_ratio = plain._soft_resample(marker.contiguous(), logits, uniform)
+    ancestors = hidden[..., 0].long()  # the marker is the ancestor's slot
+    log_w = torch.log_softmax(logits, -1)
+    q = plain.alpha * log_w.exp() + (1 - plain.alpha) / k
+    expected = (log_w - q.log()).gather(1, ancestors)
+    torch.testing.assert_close(log_ratio, expected)
+    assert not torch.allclose(log_ratio, log_ratio[:, :1])  # the weights are not uniform
+    # ancestors follow q: each is the first slot whose cumulative q exceeds u
+    cdf = q.cumsum(-1)
+    picked_cdf = cdf.gather(1, ancestors)
+    below = torch.where(ancestors > 0, cdf.gather(1, (ancestors - 1).clamp_min(0)), 0.0)
+    target = uniform * cdf[:, -1:]
+    assert bool(((below <= target + 1e-6) & (target < picked_cdf + 1e-6)).all())

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Callable
 from typing import Literal, NamedTuple
 
@@ -175,10 +176,13 @@ def compile_enabled() -> bool:
 
 
 _COMPILED: dict[str, Callable] = {}
+_BROKEN: list[str] = []  # why compiling failed on this machine, once known
 
 
 def compiled(name: str) -> Callable:
-    """The compiled version of ``cell_step`` or ``step_outputs`` (built on first use)."""
+    """The compiled version of ``cell_step`` or ``step_outputs`` (built on first use). Where
+    the compiler cannot run (no C++ compiler, an unsupported platform) the first call warns
+    once and every call runs the same function eagerly."""
     if name not in _COMPILED:
         import torch._dynamo
 
@@ -186,7 +190,22 @@ def compiled(name: str) -> Callable:
         # do precisions and modes: room for all of them before dynamo gives up on a frame.
         torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 64)
         function = {"cell_step": cell_step, "step_outputs": step_outputs}[name]
-        _COMPILED[name] = torch.compile(function, dynamic=False)
+        fast = torch.compile(function, dynamic=False)
+
+        def call(*args: object) -> object:
+            if _BROKEN:
+                return function(*args)
+            try:
+                return fast(*args)
+            except torch._dynamo.exc.BackendCompilerFailed as error:
+                _BROKEN.append(str(error).splitlines()[0])
+                warnings.warn(
+                    f"torch.compile failed ({_BROKEN[0]}); the neural filters run unfused",
+                    stacklevel=2,
+                )
+                return function(*args)
+
+        _COMPILED[name] = call
     return _COMPILED[name]
 
 

@@ -11,11 +11,21 @@ same for every particle of a trajectory) and ``w`` (B, K) the normalised log-wei
     soft resampling with q = alpha * exp(w') + (1 - alpha) / K
 
 BatchNorm_K is ``BatchNorm1d(K)`` on (B, K, H): one channel per particle slot, statistics over
-batch and hidden units, as both reference implementations do. Speed: the ``e`` columns of both
-Linears (and their biases) are applied to all T steps at once before the time loop, so a step
-costs two (B*K, H) matmuls; the resampling draws all B*K indices with one ``torch.multinomial``
-and moves the particles with one ``index_select`` on the flattened (B*K, H) states; the head's
-raw outputs are stacked and decoded once after the loop.
+batch and hidden units, as both reference implementations do.
+
+Two implementations of a step, chosen by ``model.fused`` (default True):
+
+* the fused step, :func:`mepfrnn.models.fused.cell_step` compiled by ``torch.compile`` into a
+  few C++ kernels for forward and backward (one artefact shared by every instance), with the
+  noise generated inside the kernel from counter-based keys;
+* the plain step, :meth:`ParticleGRU._advance_plain`: op by op with torch's own modules
+  (``nn.BatchNorm1d``, ``searchsorted`` resampling), the oracle the fused one is tested against.
+
+Both draw their noise from the same per-step keys (:meth:`ParticleGRU._noise_keys`, from the
+model's generator), so with the same weights and seed they agree to float tolerance. Either way
+the ``e`` columns of both Linears (and their biases) are applied to all T steps at once before
+the time loop, so a step costs two (B*K, H) matmuls, and the head's raw outputs are decoded once
+after the loop. ``model.precision = "bfloat16"`` runs the matmuls under bfloat16 autocast.
 """
 
 from __future__ import annotations

@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Round-robin passes over recipes/equal-budget.json: each pass resumes every unfinished run for
+# at most MINUTES wall-clock minutes (its CPU budget, budget_minutes, is the real limit), so all
+# models advance together and an interrupted session loses at most one pass of one run.
+# Usage: bash scripts/train-equal-budget.sh [PASSES=6] [MINUTES=10]   (run it with nohup ... &)
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+passes="${1:-6}"
+minutes="${2:-10}"
+for pass in $(seq 1 "$passes"); do
+    echo "== pass $pass/$passes ($(date -u +%H:%M:%S))"
+    .venv/bin/mepfrnn train --recipe recipes/equal-budget.json --resume --minutes "$minutes" --quiet
+done
