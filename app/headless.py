@@ -9,7 +9,6 @@ included.
 from __future__ import annotations
 
 import asyncio
-import json
 import threading
 import time
 from collections.abc import Callable
@@ -113,11 +112,10 @@ def untrained_checkpoint(
         BestMetrics,
         DataSizes,
         Manifest,
-        Normalization,
         save_checkpoint,
     )
     from mepfrnn.metrics import fse, mse_c
-    from mepfrnn.models import build_model, model_class
+    from mepfrnn.models import build_model
     from mepfrnn.simulate import simulate
 
     sim = sim or SimConfig()
@@ -128,19 +126,13 @@ def untrained_checkpoint(
         estimates = model(val.motions, val.measurements).estimates
     val_mse = float(mse_c(estimates, val.states).mean())
     val_fse = float(fse(estimates, val.states).mean())
-    manifest = Manifest(
-        kind=kind,
-        config=model.config.model_dump(),
-        world_specific=model_class(kind).world_specific,
-        world_name=world.name,
-        world_fingerprint=world.fingerprint(),
-        world=json.loads(world.to_json()),
-        sim=sim,
+    manifest = Manifest.for_model(
+        model,
+        world,
+        sim,
         data=DataSizes(train=0, val=0),
         epochs=0,
         best=BestMetrics(val_mse_c=val_mse, val_fse=val_fse, epoch=0),
-        normalization=Normalization(mean=model.input_mean.tolist(), std=model.input_std.tolist()),
-        num_parameters=sum(p.numel() for p in model.parameters()),
     )
     directory.mkdir(parents=True, exist_ok=True)
     save_checkpoint(directory, model, manifest)

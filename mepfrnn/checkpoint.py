@@ -96,6 +96,43 @@ class Manifest(BaseModel):
         """The world this checkpoint was trained on."""
         return world_from_json(json.dumps(self.world), "checkpoint manifest (world)")
 
+    @classmethod
+    def for_model(
+        cls,
+        model: NeuralModel,
+        world: World,
+        sim: SimConfig,
+        *,
+        data: DataSizes,
+        epochs: int,
+        best: BestMetrics,
+        train_config: dict[str, Any] | None = None,
+        dtype: WeightsDtype = "float32",
+        commit: str | None = None,
+    ) -> Manifest:
+        """The manifest of ``model`` as it is now: everything derivable from the model and the
+        world is filled in here, so the trainer, the lab's helpers and the tests agree."""
+        return cls(
+            kind=model.kind,
+            config=model.config.model_dump(),
+            world_specific=model.world_specific,
+            world_name=world.name,
+            world_fingerprint=world.fingerprint(),
+            world=json.loads(world.to_json()),
+            sim=sim,
+            data=data,
+            epochs=epochs,
+            best=best,
+            normalization=Normalization(
+                mean=model.input_mean.tolist(), std=model.input_std.tolist()
+            ),
+            num_parameters=sum(p.numel() for p in model.parameters() if p.requires_grad),
+            train_config=train_config or {},
+            git_commit=commit if commit is not None else git_commit(),
+            created=now_iso(),
+            dtype=dtype,
+        )
+
 
 @dataclass(frozen=True)
 class CheckpointInfo:

@@ -36,12 +36,10 @@ from mepfrnn.checkpoint import (
     BestMetrics,
     DataSizes,
     Manifest,
-    Normalization,
     WeightsDtype,
     atomic_torch_save,
     git_commit,
     model_class,
-    now_iso,
     read_manifest,
     safe_torch_load,
     save_checkpoint,
@@ -388,6 +386,163 @@ def _rewrite_metrics(path: Path, keep_epochs: int) -> None:
 # --- the loop -------------------------------------------------------------------------------
 
 
+class _Clock:
+    """The run's time: wall seconds (all invocations), CPU seconds of training (process time,
+    data loading excluded) and the optimizer step count, continued from ``last.pt``."""
+
+    def __init__(self, state: dict[str, Any] | None) -> None:
+        self.wall0 = float(state["seconds"]) if state else 0.0
+        self.cpu0 = float(state.get("cpu_seconds", self.wall0)) if state else 0.0
+        self.step = int(state.get("step", 0)) if state else 0
+        self.started = time.perf_counter()
+        self.cpu_started = time.process_time()
+
+    def start_training(self) -> None:
+        self.cpu_started = time.process_time()
+
+    def wall(self) -> float:
+        return self.wall0 + time.perf_counter() - self.started
+
+    def invocation(self) -> float:
+        return time.perf_counter() - self.started
+
+    def cpu(self) -> float:
+        return self.cpu0 + time.process_time() - self.cpu_started
+
+
+def _open_run(
+    out_dir: Path, kind: str, world: World, config: TrainConfig, resume: bool, overwrite: bool
+) -> dict[str, Any] | None:
+    """The run-folder policy: the saved state when resuming; refuse to overwrite a run unless
+    asked. Nothing on disk changes here."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise MepfrnnError(f"output {out_dir} exists and is not a directory")
+    if resume:
+        state = _load_last(out_dir)
+        _check_resume(_run_info(state, out_dir), kind, world, config, out_dir)
+        return state
+    if has_run(out_dir) and not overwrite:
+        raise MepfrnnError(
+            f"{out_dir} already holds a training run; resume it or choose to overwrite it"
+        )
+    return None
+
+
+def _restore(
+    model: NeuralModel, optimizer: torch.optim.Optimizer, state: dict[str, Any], out_dir: Path
+) -> None:
+    try:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+    except (RuntimeError, ValueError, KeyError) as error:
+        raise MepfrnnError(
+            f"cannot resume {out_dir}: its {LAST_NAME} does not fit the model ({error})"
+        ) from None
+    torch.set_rng_state(state["rng"])
+
+
+@dataclass
+class _EpochResult:
+    loss_sum: float = 0.0
+    loss_count: int = 0
+    cut: bool = False  # ended early by a time budget
+    stopped: bool = False  # ended by the stop event
+    sequence_steps: int = 0
+
+
+def _train_epoch(
+    model: NeuralModel,
+    optimizer: torch.optim.Optimizer,
+    loss_fn: Callable[..., torch.Tensor],
+    data: Trajectories,
+    config: TrainConfig,
+    epoch: int,
+    clock: _Clock,
+    out_of_time: Callable[[], bool],
+    stopping: Callable[[], bool],
+    step_times: list[float],
+    progress: bool,
+) -> _EpochResult:
+    """One pass over the shuffled training set (the paper's recipe plus the schedule,
+    curriculum and precision options); stops early on a budget or the stop event."""
+    n, total_steps = len(data), data.states.shape[1]
+    num_batches = math.ceil(n / config.batch_size)
+    shuffle = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
+    order = torch.randperm(n, generator=shuffle).to(data.states.device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    model.train()
+    result = _EpochResult(sequence_steps=total_steps)
+    with Progress(num_batches, f"epoch {epoch + 1}/{config.epochs}", force=False) as bar:
+        bar.enabled = bar.enabled and progress
+        for index in range(num_batches):
+            if stopping():
+                result.stopped = True
+                return result
+            step_started = time.perf_counter()
+            elapsed = clock.cpu() if config.budget_minutes is not None else clock.wall()
+            steps = result.sequence_steps = sequence_steps(config, total_steps, elapsed)
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(config, clock.step, elapsed)
+            batch = data.subset(order[index * config.batch_size : (index + 1) * config.batch_size])
+            estimates = model(batch.motions[:, :steps], batch.measurements[:, :steps]).estimates
+            loss = loss_fn(estimates, batch.states[:, :steps], beta=config.beta)
+            optimizer.zero_grad(set_to_none=True)
+            if torch.isfinite(loss):
+                loss.backward()
+                if config.grad_clip is not None:
+                    torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+                optimizer.step()
+                clock.step += 1
+                result.loss_sum += float(loss.detach()) * len(batch)
+                result.loss_count += len(batch)
+            step_times.append(time.perf_counter() - step_started)
+            running = result.loss_sum / result.loss_count if result.loss_count else float("nan")
+            bar.update(index + 1, f"loss {running:.4g}")
+            if out_of_time():
+                result.cut = index + 1 < num_batches
+                break
+    if result.loss_count == 0:
+        raise MepfrnnError(
+            f"training diverged: every batch of epoch {epoch + 1} had a non-finite loss "
+            "(try a smaller --lr or --grad-clip)"
+        )
+    return result
+
+
+def _save_last(
+    out_dir: Path,
+    kind: str,
+    world: World,
+    config: TrainConfig,
+    epoch: int,
+    clock: _Clock,
+    reason: StopReason | None,
+    best: BestMetrics | None,
+    model: NeuralModel,
+    optimizer: torch.optim.Optimizer,
+) -> None:
+    """``last.pt``: everything ``--resume`` needs, written atomically."""
+    atomic_torch_save(
+        {
+            "format_version": LAST_FORMAT,
+            "kind": kind,
+            "world": json.loads(world.to_json()),
+            "world_fingerprint": world.fingerprint(),
+            "train_config": config.model_dump(mode="json"),
+            "epoch": epoch,
+            "seconds": clock.wall(),
+            "cpu_seconds": clock.cpu(),
+            "step": clock.step,
+            "stop_reason": reason or ("epochs" if epoch >= config.epochs else None),
+            "best": best.model_dump() if best else None,
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "rng": torch.get_rng_state(),
+        },
+        out_dir / LAST_NAME,
+    )
+
+
 def train(
     world: World,
     kind: str,
@@ -410,19 +565,8 @@ def train(
     device = resolve_device(config.device)
     if config.threads:
         torch.set_num_threads(config.threads)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise MepfrnnError(f"output {out_dir} exists and is not a directory")
-    state: dict[str, Any] | None = None
-    if resume:
-        state = _load_last(out_dir)
-        _check_resume(_run_info(state, out_dir), kind, world, config, out_dir)
-    elif has_run(out_dir) and not overwrite:
-        raise MepfrnnError(
-            f"{out_dir} already holds a training run; resume it or choose to overwrite it"
-        )
-    seconds0 = float(state["seconds"]) if state else 0.0
-    cpu0 = float(state.get("cpu_seconds", seconds0)) if state else 0.0
-    step = int(state.get("step", 0)) if state else 0
+    state = _open_run(out_dir, kind, world, config, resume, overwrite)
+    clock = _Clock(state)
     epoch = int(state["epoch"]) if state else 0
     torch.manual_seed(config.seed)
     model = build_model(kind, world, config)  # before touching files: a bad config fails here
@@ -433,8 +577,6 @@ def train(
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics_path = out_dir / METRICS_NAME
     _rewrite_metrics(metrics_path, epoch)
-    started = time.perf_counter()
-    cpu_started = time.process_time()
 
     def stopping() -> bool:
         return stop is not None and stop.is_set()
@@ -443,6 +585,7 @@ def train(
         if stopping():
             raise _Stopped
 
+    previous_best = _resume_best(out_dir, kind, state.get("best")) if state else None
     try:
         data_dir = Path(config.data_dir)
         train_data = load_or_simulate(
@@ -452,160 +595,79 @@ def train(
             world, "val", config.val_size, config.sim, data_dir, data_progress
         ).to(device)
     except _Stopped:
-        previous = _resume_best(out_dir, kind, state.get("best")) if state else None
-        return TrainResult(out_dir, epoch, previous, "signal", seconds0)
+        return TrainResult(out_dir, epoch, previous_best, "signal", clock.wall0)
 
-    cpu_started = time.process_time()  # the CPU budget counts training, not data loading
+    clock.start_training()  # the CPU budget counts training, not data loading
     mean, std = normalization_stats(train_data)
     model.set_normalization(mean, std)
     model.to(device)
     optimizer = make_optimizer(model, config)
-    best: BestMetrics | None = None
+    best = previous_best
     if state is not None:
-        try:
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-        except (RuntimeError, ValueError, KeyError) as error:
-            raise MepfrnnError(
-                f"cannot resume {out_dir}: its {LAST_NAME} does not fit the model ({error})"
-            ) from None
-        torch.set_rng_state(state["rng"])
-        best = _resume_best(out_dir, kind, state.get("best"))
+        _restore(model, optimizer, state, out_dir)
 
     loss_fn = LOSSES[config.loss or cls.loss_name]
-    budget = config.minutes * 60.0 if config.minutes is not None else None
-
-    def cpu_budget_spent() -> bool:
-        spent = cpu0 + time.process_time() - cpu_started
-        return config.budget_minutes is not None and spent >= config.budget_minutes * 60.0
+    wall_budget = config.minutes * 60.0 if config.minutes is not None else None
+    cpu_budget = config.budget_minutes * 60.0 if config.budget_minutes is not None else None
 
     def out_of_time() -> bool:
         """This invocation's wall-clock ``minutes`` or the run's CPU ``budget_minutes`` spent."""
-        wall = budget is not None and time.perf_counter() - started >= budget
-        return wall or cpu_budget_spent()
+        wall = wall_budget is not None and clock.invocation() >= wall_budget
+        return wall or (cpu_budget is not None and clock.cpu() >= cpu_budget)
 
-    def schedule_seconds() -> float:
-        if config.budget_minutes is not None:
-            return cpu0 + time.process_time() - cpu_started
-        return seconds0 + time.perf_counter() - started
-
-    params = [p for p in model.parameters() if p.requires_grad]
-    n = len(train_data)
-    num_batches = math.ceil(n / config.batch_size)
+    spent_before = cpu_budget is not None and clock.cpu0 >= cpu_budget
     stop_reason: StopReason = "epochs" if epoch >= config.epochs else "budget"
-    normalization = Normalization(mean=mean.tolist(), std=model.input_std.tolist())
     step_times: list[float] = []  # this invocation's optimizer steps (warm-up report)
     first_epoch = True
-    total_steps = train_data.states.shape[1]
-
-    spent_before = config.budget_minutes is not None and cpu0 >= config.budget_minutes * 60.0
     while epoch < config.epochs and not spent_before:
-        shuffle = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
-        order = torch.randperm(n, generator=shuffle).to(device)
-        model.train()
-        loss_sum, loss_count, cut = 0.0, 0, False
-        steps_now = total_steps
-        label = f"epoch {epoch + 1}/{config.epochs}"
-        with Progress(num_batches, label, force=False) as bar:
-            bar.enabled = bar.enabled and progress
-            for index in range(num_batches):
-                if stopping():
-                    break
-                step_started = time.perf_counter()
-                elapsed = schedule_seconds()
-                steps_now = sequence_steps(config, total_steps, elapsed)
-                for group in optimizer.param_groups:
-                    group["lr"] = learning_rate(config, step, elapsed)
-                batch = train_data.subset(
-                    order[index * config.batch_size : (index + 1) * config.batch_size]
-                )
-                estimates = model(
-                    batch.motions[:, :steps_now], batch.measurements[:, :steps_now]
-                ).estimates
-                loss = loss_fn(estimates, batch.states[:, :steps_now], beta=config.beta)
-                optimizer.zero_grad(set_to_none=True)
-                if torch.isfinite(loss):
-                    loss.backward()
-                    if config.grad_clip is not None:
-                        torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-                    optimizer.step()
-                    step += 1
-                    loss_sum += float(loss.detach()) * len(batch)
-                    loss_count += len(batch)
-                step_times.append(time.perf_counter() - step_started)
-                running = loss_sum / loss_count if loss_count else float("nan")
-                bar.update(index + 1, f"loss {running:.4g}")
-                if out_of_time():
-                    cut = index + 1 < num_batches
-                    break
-        if stopping():
+        done = _train_epoch(
+            model,
+            optimizer,
+            loss_fn,
+            train_data,
+            config,
+            epoch,
+            clock,
+            out_of_time,
+            stopping,
+            step_times,
+            progress,
+        )
+        if done.stopped:
             stop_reason = "signal"
             break
-        if loss_count == 0:
-            raise MepfrnnError(
-                f"training diverged: every batch of epoch {epoch + 1} had a non-finite loss "
-                "(try a smaller --lr or --grad-clip)"
-            )
         val_mse, val_fse = validate(model, val_data, config.val_batch_size, config.seed)
         epoch += 1
         improved = math.isfinite(val_mse) and (best is None or val_mse < best.val_mse_c)
         if improved:
             best = BestMetrics(val_mse_c=val_mse, val_fse=val_fse, epoch=epoch)
-            manifest = Manifest(
-                kind=kind,
-                config=model.config.model_dump(),
-                world_specific=cls.world_specific,
-                world_name=world.name,
-                world_fingerprint=world.fingerprint(),
-                world=json.loads(world.to_json()),
-                sim=config.sim,
+            manifest = Manifest.for_model(
+                model,
+                world,
+                config.sim,
                 data=DataSizes(train=config.train_size, val=config.val_size),
                 epochs=epoch,
                 best=best,
-                normalization=normalization,
-                num_parameters=sum(p.numel() for p in params),
                 train_config=config.model_dump(mode="json"),
-                git_commit=commit,
-                created=now_iso(),
                 dtype=config.dtype,
+                commit=commit,
             )
             save_checkpoint(out_dir, model, manifest)
-        seconds = seconds0 + time.perf_counter() - started
-        cpu_seconds = cpu0 + time.process_time() - cpu_started
-        timed_out = out_of_time()
-        reason: StopReason | None = "budget" if timed_out and epoch < config.epochs else None
-        atomic_torch_save(
-            {
-                "format_version": LAST_FORMAT,
-                "kind": kind,
-                "world": json.loads(world.to_json()),
-                "world_fingerprint": world.fingerprint(),
-                "train_config": config.model_dump(mode="json"),
-                "epoch": epoch,
-                "seconds": seconds,
-                "cpu_seconds": cpu_seconds,
-                "step": step,
-                "stop_reason": reason or ("epochs" if epoch >= config.epochs else None),
-                "best": best.model_dump() if best else None,
-                "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "rng": torch.get_rng_state(),
-            },
-            out_dir / LAST_NAME,
-        )
+        reason: StopReason | None = "budget" if out_of_time() and epoch < config.epochs else None
+        _save_last(out_dir, kind, world, config, epoch, clock, reason, best, model, optimizer)
         line = EpochMetrics(
             epoch=epoch,
-            train_loss=_finite(loss_sum / loss_count),
+            train_loss=_finite(done.loss_sum / done.loss_count),
             val_mse_c=_finite(val_mse),
             val_fse=_finite(val_fse),
-            seconds=round(seconds, 3),
+            seconds=round(clock.wall(), 3),
             best=improved,
             best_val_mse_c=best.val_mse_c if best else None,
             lr=optimizer.param_groups[0]["lr"],
-            partial=cut,
-            cpu_seconds=round(cpu_seconds, 3),
+            partial=done.cut,
+            cpu_seconds=round(clock.cpu(), 3),
             warmup_seconds=_warmup(step_times) if first_epoch else None,
-            sequence_steps=steps_now,
+            sequence_steps=done.sequence_steps,
         )
         first_epoch = False
         with metrics_path.open("a") as handle:
@@ -616,8 +678,7 @@ def train(
         if reason == "budget":
             stop_reason = "budget"
             break
-    seconds = seconds0 + time.perf_counter() - started
-    return TrainResult(out_dir, epoch, best, stop_reason, seconds)
+    return TrainResult(out_dir, epoch, best, stop_reason, clock.wall())
 
 
 __all__ = [

@@ -21,7 +21,6 @@ from mepfrnn.checkpoint import (
     BestMetrics,
     DataSizes,
     Manifest,
-    Normalization,
     find_checkpoints,
     load_checkpoint,
     load_filter,
@@ -140,19 +139,13 @@ def make_model(
 def make_manifest(
     model: NeuralModel, world: World, dtype: str = "float32", mse: float = 1.0
 ) -> Manifest:
-    return Manifest(
-        kind=model.kind,
-        config=model.config.model_dump(),
-        world_specific=model.world_specific,
-        world_name=world.name,
-        world_fingerprint=world.fingerprint(),
-        world=json.loads(world.to_json()),
-        sim=SIM,
+    return Manifest.for_model(
+        model,
+        world,
+        SIM,
         data=DataSizes(train=10, val=5),
         epochs=3,
         best=BestMetrics(val_mse_c=mse, val_fse=0.5, epoch=2),
-        normalization=Normalization(mean=model.input_mean.tolist(), std=model.input_std.tolist()),
-        num_parameters=sum(p.numel() for p in model.parameters()),
         dtype=dtype,
     )
 
