@@ -514,3 +514,20 @@ def test_fast_flag_sets_the_fast_recipe_and_explicit_flags_win(tmp_path: Path) -
     overrides = cli_overrides(args)
     assert overrides["precision"] == FAST_RECIPE["precision"] == "bfloat16"
     assert overrides["lr"] == "0.01"
+
+
+def test_recipe_world_filter_and_cpu_budget_completion(tmp_path: Path, tiny_kinds, capsys) -> None:
+    world = world_file(tmp_path)
+    runs = [{"model": "tiny", "budget_minutes": 0.005, "epochs": 10_000}]
+    recipe = write_recipe(tmp_path / "r.json", world, tmp_path / "data", runs)
+    root = tmp_path / "ck"
+    base = ["train", "--recipe", str(recipe), "--out", str(root), "--quiet"]
+    assert main([*base, "--recipe-world", "elsewhere"]) == 2
+    assert "no runs on elsewhere" in capsys.readouterr().err
+    assert main(["train", "--recipe-world", "tiny6", "--world", str(world)]) == 2
+    assert main([*base, "--recipe-world", world.stem]) == 0
+    info = read_run(root / "tiny6" / "tiny")
+    assert info.stop_reason == "budget" and info.cpu_seconds >= 0.005 * 60
+    capsys.readouterr()
+    assert main([*base, "--resume", "--minutes", "5"]) == 0  # another pass: nothing left
+    assert "already complete, skipped" in capsys.readouterr().out

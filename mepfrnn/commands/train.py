@@ -71,6 +71,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--recipe", type=Path, metavar="FILE", help="train every run of a recipe")
     parser.add_argument(
+        "--recipe-world",
+        action="append",
+        metavar="WORLD",
+        help="with --recipe: only the runs on this world (repeatable)",
+    )
+    parser.add_argument(
         "--model-args", metavar="JSON", help="model config overrides as a JSON object"
     )
     parser.add_argument("--quiet", action="store_true", help="no per-epoch lines on stdout")
@@ -225,6 +231,15 @@ def recipe_jobs(args: argparse.Namespace, overrides: dict[str, Any]) -> list[Job
             "--recipe takes the worlds and models from the file, not --world/--model"
         )
     recipe = load_recipe(args.recipe)
+    if args.recipe_world:
+
+        def names(run: RecipeRun) -> set[str]:  # a world is named, or given as a file
+            return {run.world, Path(run.world).stem}
+
+        unknown = set(args.recipe_world) - set().union(*(names(run) for run in recipe.runs))
+        if unknown:
+            raise MepfrnnError(f"recipe {args.recipe} has no runs on {', '.join(sorted(unknown))}")
+        recipe.runs = [run for run in recipe.runs if names(run) & set(args.recipe_world)]
     root = args.out or CHECKPOINTS_DIR
     jobs: list[Job] = []
     seen: set[Path] = set()
@@ -340,6 +355,8 @@ def run(args: argparse.Namespace) -> int:
         if args.resume and args.force:
             raise MepfrnnError("--resume and --force contradict each other; pick one")
         overrides = cli_overrides(args)
+        if args.recipe_world and not args.recipe:
+            raise MepfrnnError("--recipe-world needs --recipe")
         jobs = recipe_jobs(args, overrides) if args.recipe else [single_job(args, overrides)]
         return run_jobs(jobs, args)
     except (MepfrnnError, KeyboardInterrupt):
