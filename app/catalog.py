@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mepfrnn.checkpoint import find_checkpoints
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.world import World, load_world, world_from_json
 
@@ -225,14 +226,9 @@ class CheckpointCatalog:
             choices = self._fits.get(key)
         if choices is None:
             try:
-                from mepfrnn.checkpoint import find_checkpoints
-            except ImportError:
-                infos: list[Any] = []
-            else:
-                try:
-                    infos = find_checkpoints(self.root, world)
-                except (MepfrnnError, OSError):
-                    infos = []
+                infos = find_checkpoints(self.root, world)
+            except (MepfrnnError, OSError):
+                infos = []
             choices = sorted(
                 (_choice(info) for info in infos),
                 key=lambda c: (

@@ -41,14 +41,11 @@ def classical_kinds() -> list[str]:
 
 
 def neural_kinds() -> list[str]:
-    """Kinds loaded from checkpoints: the model registry's kinds, or the known list."""
-    try:
-        from mepfrnn.models import MODEL_CLASSES  # type: ignore[attr-defined]
+    """Kinds loaded from checkpoints: the model registry's kinds, the known ones first."""
+    from mepfrnn import models
 
-        kinds = list(MODEL_CLASSES)
-    except ImportError:
-        kinds = []
-    ordered = [k for k in KNOWN_NEURAL_KINDS if k in kinds or not kinds]
+    kinds = list(models.MODEL_CLASSES)
+    ordered = [k for k in KNOWN_NEURAL_KINDS if k in kinds]
     return ordered + sorted(k for k in kinds if k not in ordered)
 
 

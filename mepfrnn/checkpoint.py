@@ -158,20 +158,12 @@ class CheckpointInfo:
 # --- helpers ------------------------------------------------------------------------------
 
 
-def model_classes() -> dict[str, type[NeuralModel]]:
-    """The registry of trainable model kinds (``mepfrnn.models.MODEL_CLASSES``)."""
-    import mepfrnn.models as models
-
-    return dict(getattr(models, "MODEL_CLASSES", {}))
-
-
 def model_class(kind: str) -> type[NeuralModel]:
-    """The model class registered for ``kind``; a clear error for an unknown kind."""
-    classes = model_classes()
-    if kind not in classes:
-        known = ", ".join(sorted(classes)) or "none registered"
-        raise MepfrnnError(f"unknown model kind '{kind}' (known: {known})")
-    return classes[kind]
+    """The model class registered for ``kind`` (:func:`mepfrnn.models.model_class`, imported
+    late: the models import this package's siblings)."""
+    from mepfrnn.models import model_class as registered
+
+    return registered(kind)
 
 
 def git_commit() -> str:

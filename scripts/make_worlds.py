@@ -58,10 +58,20 @@ MOTIF_BEACONS = d4_orbit(1.5, 1.5, 4.5) | d4_orbit(4.5, 1.7, 4.5) | {(4.5, 4.5)}
 
 def tiled(name: str, tiles: int) -> World:
     size = 9 * tiles
-    cells = {(ix + 9 * a, iy + 9 * b) for a in range(tiles) for b in range(tiles)
-             for ix, iy in MOTIF_CELLS}
-    beacons = sorted({(x + 9 * a, y + 9 * b) for a in range(tiles) for b in range(tiles)
-                      for x, y in MOTIF_BEACONS})
+    cells = {
+        (ix + 9 * a, iy + 9 * b)
+        for a in range(tiles)
+        for b in range(tiles)
+        for ix, iy in MOTIF_CELLS
+    }
+    beacons = sorted(
+        {
+            (x + 9 * a, y + 9 * b)
+            for a in range(tiles)
+            for b in range(tiles)
+            for x, y in MOTIF_BEACONS
+        }
+    )
     return World(
         name=name,
         width=size,
@@ -89,10 +99,26 @@ LABYRINTH = [
     "..................................",
 ]
 LABYRINTH_BEACONS = [
-    (2.5, 11.5), (5.5, 10.5), (10.5, 13.2), (12.3, 10.5), (15.5, 3.5), (19.5, 12.5),
-    (22.5, 12.7), (22.5, 5.5), (9.5, 3.5), (14.5, 8.2), (24.5, 8.5), (26.5, 7.5),
-    (31.5, 9.5), (31.5, 11.5), (28.5, 4.5), (22.4, 2.5), (4.5, 5.5), (12.3, 1.5),
-    (27.5, 2.5), (30.2, 4.5),
+    (2.5, 11.5),
+    (5.5, 10.5),
+    (10.5, 13.2),
+    (12.3, 10.5),
+    (15.5, 3.5),
+    (19.5, 12.5),
+    (22.5, 12.7),
+    (22.5, 5.5),
+    (9.5, 3.5),
+    (14.5, 8.2),
+    (24.5, 8.5),
+    (26.5, 7.5),
+    (31.5, 9.5),
+    (31.5, 11.5),
+    (28.5, 4.5),
+    (22.4, 2.5),
+    (4.5, 5.5),
+    (12.3, 1.5),
+    (27.5, 2.5),
+    (30.2, 4.5),
 ]
 
 
@@ -111,8 +137,10 @@ def main() -> None:
     OUT.mkdir(exist_ok=True)
     for world in (world10(), tiled("world18", 2), tiled("world27", 3), labyrinth()):
         world.save(OUT / f"{world.name}.json")
-        print(f"{world.name}: {world.width}x{world.height}, free {world.free_area}, "
-              f"{len(world.beacons)} beacons")
+        print(
+            f"{world.name}: {world.width}x{world.height}, free {world.free_area}, "
+            f"{len(world.beacons)} beacons"
+        )
 
 
 if __name__ == "__main__":

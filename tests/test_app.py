@@ -4,7 +4,6 @@ per browser tab, GUI handles driven from Python and the scene read back from the
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 import subprocess
@@ -30,7 +29,6 @@ from app.training import JobState
 from mepfrnn.world import WORLDS_DIR, get_world
 
 REPO = Path(__file__).resolve().parents[1]
-HAS_TRAIN = importlib.util.find_spec("mepfrnn.commands.train") is not None
 
 
 @pytest.fixture(scope="module")
@@ -384,7 +382,6 @@ def test_extension_panels_get_frames_in_the_same_batch(lab: Lab) -> None:
 # --- training -------------------------------------------------------------------------------
 
 
-@pytest.mark.skipif(not HAS_TRAIN, reason="the train command is not there yet")
 def test_a_training_job_runs_and_its_checkpoint_shows_up(lab: Lab, browser: Browser) -> None:
     tab, panel = browser.tab, browser.tab.training
     other = open_tab(lab)
@@ -420,7 +417,6 @@ def test_a_training_job_runs_and_its_checkpoint_shows_up(lab: Lab, browser: Brow
         other.client.close()
 
 
-@pytest.mark.skipif(not HAS_TRAIN, reason="the train command is not there yet")
 def test_a_running_job_can_be_cancelled(lab: Lab, browser: Browser) -> None:
     panel = browser.tab.training
     panel.model.value = "mepfrnn"

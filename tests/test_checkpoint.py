@@ -98,7 +98,7 @@ TINY_CLASSES = {"tiny": TinyModel, "tinymap": TinyMapModel}
 
 def register_tiny() -> dict:
     """Add the tiny kinds to ``mepfrnn.models.MODEL_CLASSES`` (for subprocesses)."""
-    registry = dict(getattr(models, "MODEL_CLASSES", {}))
+    registry = dict(models.MODEL_CLASSES)
     registry.update(TINY_CLASSES)
     models.MODEL_CLASSES = registry
     return registry
@@ -121,7 +121,7 @@ SIM = SimConfig(steps=12)
 
 @pytest.fixture
 def tiny_kinds(monkeypatch: pytest.MonkeyPatch) -> None:
-    registry = dict(getattr(models, "MODEL_CLASSES", {}))
+    registry = dict(models.MODEL_CLASSES)
     registry.update(TINY_CLASSES)
     monkeypatch.setattr(models, "MODEL_CLASSES", registry, raising=False)
 
@@ -408,7 +408,7 @@ def test_find_checkpoints_filters_by_world(tmp_path: Path, tiny_kinds: None) -> 
 # --- the real models, once they exist ------------------------------------------------------
 
 
-REAL_KINDS = sorted(set(getattr(models, "MODEL_CLASSES", {})) - set(TINY_CLASSES))
+REAL_KINDS = sorted(set(models.MODEL_CLASSES) - set(TINY_CLASSES))
 
 
 @pytest.mark.parametrize("kind", REAL_KINDS)

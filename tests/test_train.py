@@ -53,7 +53,7 @@ WRAPPER = (
 
 @pytest.fixture
 def tiny_kinds(monkeypatch: pytest.MonkeyPatch) -> None:
-    registry = dict(getattr(models, "MODEL_CLASSES", {}))
+    registry = dict(models.MODEL_CLASSES)
     registry.update(tiny.TINY_CLASSES)
     monkeypatch.setattr(models, "MODEL_CLASSES", registry, raising=False)
 
@@ -353,7 +353,7 @@ def test_shipped_cpu_recipe_is_valid() -> None:
     for run in recipe.runs:
         get_world(run.world)
         make_config(merge(recipe.defaults, run.model_extra or {}), f"{run.world}/{run.model}")
-        if run.model in getattr(models, "MODEL_CLASSES", {}):
+        if run.model in models.MODEL_CLASSES:
             cls = models.MODEL_CLASSES[run.model]
             cls.Config(**make_config(merge(recipe.defaults, run.model_extra or {}), "").model_args)
 
@@ -373,7 +373,7 @@ SMALL_MEPFRNN = {
 def start_training(tmp_path: Path, out: Path) -> tuple[subprocess.Popen, str]:
     """``python -m mepfrnn train`` on a small mePFRNN (the tiny model until it exists)."""
     args = cli_args(tmp_path, out, "--epochs", "100000", "--train-size", "64")
-    if "mepfrnn" in getattr(models, "MODEL_CLASSES", {}):
+    if "mepfrnn" in models.MODEL_CLASSES:
         kind = "mepfrnn"
         args[args.index("tiny")] = kind
         command = [
@@ -447,7 +447,7 @@ def test_sigterm_finishes_cleanly_with_exit_0(tmp_path: Path, tiny_kinds) -> Non
 # --- the real models, once they exist -------------------------------------------------------
 
 
-REAL_KINDS = sorted(set(getattr(models, "MODEL_CLASSES", {})) - set(tiny.TINY_CLASSES))
+REAL_KINDS = sorted(set(models.MODEL_CLASSES) - set(tiny.TINY_CLASSES))
 
 
 @pytest.mark.parametrize("kind", REAL_KINDS)
