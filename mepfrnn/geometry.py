@@ -11,9 +11,14 @@ TWO_PI = 2.0 * math.pi
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
-    """Wrap angles to (-pi, pi]."""
-    wrapped = torch.remainder(angle + math.pi, TWO_PI) - math.pi
-    return torch.where(wrapped <= -math.pi, wrapped + TWO_PI, wrapped)
+    """Wrap angles to (-pi, pi], the project's one convention (``atan2``'s range):
+    pi - ((pi - a) mod 2 pi)."""
+    return math.pi - torch.remainder(math.pi - angle, TWO_PI)
+
+
+def wrap_angle_(angle: torch.Tensor) -> torch.Tensor:
+    """:func:`wrap_angle` in place (the filters' hot loops)."""
+    return angle.neg_().add_(math.pi).remainder_(TWO_PI).neg_().add_(math.pi)
 
 
 def circular_mean(angles: torch.Tensor, weights: torch.Tensor, dim: int = -1) -> torch.Tensor:

@@ -33,8 +33,9 @@ import torch
 from pydantic import Field
 
 from mepfrnn.filters.beacon_grid import BeaconGrid
-from mepfrnn.filters.particles import ParticleConfig, ParticleFilterBase, motion_heading, wrap_
+from mepfrnn.filters.particles import ParticleConfig, ParticleFilterBase, motion_heading
 from mepfrnn.filters.registry import register_filter
+from mepfrnn.geometry import wrap_angle_
 from mepfrnn.simulate import SimConfig
 from mepfrnn.world import World
 
@@ -121,14 +122,14 @@ class MultiparticleKalmanFilter(ParticleFilterBase):
         state[8].add_(c.process_std_heading**2)
         if c.heading_from_motion:
             self._heading_update(motion)
-        wrap_(state[2])
+        wrap_angle_(state[2])
 
         x, y = state[0], state[1]
         cell = self.grid.cell_index(x, y)
         rows, bx, by = self.grid.nearest(x, y, cell, with_beacons=True)
         assert bx is not None and by is not None
         loglik = self._range_update(torch.stack(rows), bx, by, measurement)
-        wrap_(state[2])
+        wrap_angle_(state[2])
         return loglik, self.grid.cell_index(state[0], state[1])
 
     def _heading_update(self, motion: torch.Tensor) -> None:
@@ -136,7 +137,7 @@ class MultiparticleKalmanFilter(ParticleFilterBase):
         direction, moving = motion_heading(motion)
         p = self._state[COV]
         p02, p12, p22 = p[2], p[4], p[5]
-        innovation = wrap_(direction[:, None] - self._state[2])
+        innovation = wrap_angle_(direction[:, None] - self._state[2])
         scale = moving[:, None] / (p22 + self.config.heading_std**2)  # 0 where it did not move
         g0, g1, g2 = p02 * scale, p12 * scale, p22 * scale  # the gain (times `moving`)
         self._state[0].addcmul_(g0, innovation)

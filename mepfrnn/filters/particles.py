@@ -28,7 +28,7 @@ from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters.base import Filter
 from mepfrnn.filters.fine_grid import FineGrid
 from mepfrnn.filters.resampling import Method, ancestors, effective_sample_size
-from mepfrnn.geometry import TWO_PI
+from mepfrnn.geometry import TWO_PI, wrap_angle_
 from mepfrnn.simulate import SimConfig
 from mepfrnn.world import World
 
@@ -62,11 +62,6 @@ def motion_heading(motion: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     direction = torch.atan2(motion[:, 1], motion[:, 0])
     moving = (motion[:, :2].abs().amax(-1) > MIN_STEP).to(motion.dtype)
     return direction, moving
-
-
-def wrap_(angle: torch.Tensor) -> torch.Tensor:
-    """Wrap angles to [-pi, pi) in place (the estimate's atan2 gives (-pi, pi])."""
-    return angle.add_(math.pi).remainder_(TWO_PI).sub_(math.pi)
 
 
 class ParticleFilterBase(Filter):
@@ -231,7 +226,7 @@ class ParticleFilterBase(Filter):
                 [self.config.init_std_xy] * 2 + [self.config.init_std_heading], device=self.device
             )
             pose.mul_(std[:, None, None]).add_(init_pose.T[:, :, None])
-            wrap_(pose[2])
+            wrap_angle_(pose[2])
         return pose
 
     # --- internals --------------------------------------------------------------------------

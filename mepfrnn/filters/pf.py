@@ -26,9 +26,10 @@ from __future__ import annotations
 import torch
 from pydantic import Field
 
-from mepfrnn.filters.particles import ParticleConfig, ParticleFilterBase, motion_heading, wrap_
+from mepfrnn.filters.particles import ParticleConfig, ParticleFilterBase, motion_heading
 from mepfrnn.filters.range_table import RangeTable
 from mepfrnn.filters.registry import register_filter
+from mepfrnn.geometry import wrap_angle_
 from mepfrnn.simulate import SimConfig
 from mepfrnn.world import World
 
@@ -106,7 +107,7 @@ class ParticleFilter(ParticleFilterBase):
         noise = self._noise[:rows].normal_(generator=self.generator)
         state[:rows].addcmul_(noise, std[:rows])
         if turned:
-            wrap_(state[2])
+            wrap_angle_(state[2])
 
         cell = self.grid.cell_index_xy(state[:2])
         loglik = self.grid.squared_error(cell, measurement, out=self._loglik)
