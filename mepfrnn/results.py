@@ -105,27 +105,73 @@ class PaperFigures(BaseModel):
 
 #: Where the paper's figures come from, stated in the document.
 PAPER_NOTE = (
-    "The paper's accuracy and time figures (its Table 1 and Table 2: MSE_c, FSE, ms per step) "
-    "could not be retrieved here: its text was not available to this project's search tools, "
-    "so those columns read n/a rather than numbers from memory. The paper's parameter counts "
-    "are those quoted in the project's issue 4: mePFRNN 28 802 on every world; PFRNN 99 472 / "
-    "214 160 / 465 392 / 307 696 on 10x10 / 18x18 / 27x27 / the 34x14 labyrinth (the last two "
-    "include 15 712 parameters of two convolutions that the PF-RNN reference builds for maps "
-    "wider than 18 but never uses; our PFRNN leaves them out). Issue 3 quotes the paper's "
-    "45 ms per step for PF with 10 000 particles (world not stated there). The paper's worlds "
-    "have the same sizes as ours but are not the same maps."
+    "The paper's figures are quoted from its LaTeX source (Table 1: every filter on the four "
+    "worlds, 10 000 test runs; Table 2: PF and MKF against the particle count), mean with the "
+    "standard deviation in brackets, ms per step as printed. Its PFRNN counts on 27x27 and the "
+    "labyrinth include 15 712 parameters of two convolutions that the PF-RNN reference builds "
+    "for maps wider than 18 but never uses (ours leaves them out). The paper's worlds have the "
+    "same sizes as ours but are not the same maps, so compare ratios (the 'vs PF 10k' column), "
+    "not raw MSE_c."
 )
 
-_PFRNN_PAPER = {"world10": 99_472, "world18": 214_160, "world27": 465_392, "labyrinth": 307_696}
 
-#: ``PAPER_FIGURES[world][key]``, key = a neural kind or a classical spec (``pf:200``).
+def _figures(mse: str, fse: str, parameters: int | None, ms: float) -> PaperFigures:
+    return PaperFigures(mse_c=mse, fse=fse, num_parameters=parameters, ms_per_step=ms)
+
+
+#: ``PAPER_FIGURES[world][key]``, key = a neural kind or a classical spec (``pf:200``): the
+#: paper's Table 1 (neural models, PF 200, MKF 50) and Table 2 (PF and MKF with 10 000).
 PAPER_FIGURES: dict[str, dict[str, PaperFigures]] = {
-    world: {
-        "mepfrnn": PaperFigures(num_parameters=28_802),
-        "pfrnn": PaperFigures(num_parameters=pfrnn),
-    }
-    for world, pfrnn in _PFRNN_PAPER.items()
+    "world10": {
+        "mepfrnn": _figures("0.87 (4.68)", "0.13 (0.16)", 28_802, 1.0),
+        "pfrnn": _figures("1.30 (5.70)", "0.05 (0.18)", 99_472, 1.1),
+        "heavygru": _figures("1.01 (5.31)", "0.07 (0.13)", 2_453_239, 0.4),
+        "ensemblegru": _figures("1.24 (4.49)", "0.04 (0.13)", 95_283, 4.4),
+        "pf:200": _figures("13.70 (25.47)", "1.73 (2.81)", None, 2.0),
+        "mkf:50": _figures("10.77 (23.87)", "1.37 (2.60)", None, 4.7),
+        "pf:10000": _figures("0.58 (3.67)", "0.20 (0.09)", None, 45),
+        "mkf:10000": _figures("0.82 (3.75)", "0.20 (0.03)", None, 58),
+    },
+    "world18": {
+        "mepfrnn": _figures("6.89 (23.86)", "0.51 (0.63)", 28_802, 1.0),
+        "pfrnn": _figures("10.74 (29.57)", "0.30 (0.71)", 214_160, 1.1),
+        "heavygru": _figures("6.83 (26.13)", "0.22 (0.49)", 2_682_615, 0.4),
+        "ensemblegru": _figures("9.79 (22.04)", "0.24 (0.54)", 209_971, 4.3),
+        "pf:200": _figures("74.17 (91.80)", "5.73 (5.37)", None, 2.4),
+        "mkf:50": _figures("96.13 (114.14)", "7.08 (6.57)", None, 4.6),
+        "pf:10000": _figures("3.04 (18.24)", "0.22 (0.51)", None, 48),
+        "mkf:10000": _figures("3.25 (13.89)", "0.21 (0.11)", None, 66),
+    },
+    "world27": {
+        "mepfrnn": _figures("61.94 (55.47)", "5.69 (3.79)", 28_802, 1.0),
+        "pfrnn": _figures("68.28 (64.16)", "5.86 (3.96)", 465_392, 1.1),
+        "heavygru": _figures("73.36 (67.87)", "6.22 (3.99)", 3_169_367, 0.4),
+        "ensemblegru": _figures("67.41 (59.13)", "5.86 (3.67)", 461_203, 4.3),
+        "pf:200": _figures("181.75 (171.81)", "11.09 (6.76)", None, 2.8),
+        "mkf:50": _figures("200.36 (201.07)", "12.02 (7.60)", None, 6.8),
+        "pf:10000": _figures("74.86 (79.48)", "5.94 (5.06)", None, 37),
+        "mkf:10000": _figures("55.83 (52.68)", "5.16 (3.93)", None, 50),
+    },
+    "labyrinth": {
+        "mepfrnn": _figures("1.43 (13.27)", "0.30 (0.24)", 28_802, 1.0),
+        "pfrnn": _figures("6.26 (29.28)", "0.18 (0.11)", 307_696, 1.1),
+        "heavygru": _figures("1.78 (13.80)", "0.12 (0.11)", 2_838_263, 0.4),
+        "ensemblegru": _figures("5.57 (5.66)", "0.12 (0.08)", 303_507, 4.4),
+        "pf:200": _figures("87.23 (163.00)", "4.74 (6.92)", None, 1.8),
+        "mkf:50": _figures("77.90 (169.20)", "4.19 (7.40)", None, 4.4),
+        "pf:10000": _figures("1.53 (15.06)", "0.50 (0.02)", None, 40),
+        "mkf:10000": _figures("1.50 (14.81)", "0.50 (0.03)", None, 90),
+    },
 }
+
+
+def paper_ratio(world: str, key: str) -> float | None:
+    """The paper's MSE_c of a row divided by its PF (10 000)'s on the same world: the figure
+    that travels between maps (ours are not the paper's)."""
+    row, reference = paper_figures(world, key).mse_c, paper_figures(world, "pf:10000").mse_c
+    if row is None or reference is None:
+        return None
+    return float(row.split()[0]) / float(reference.split()[0])
 
 
 def paper_figures(world: str, key: str) -> PaperFigures:

@@ -109,15 +109,25 @@ def test_goals_without_rows_are_not_applicable() -> None:
     assert not any("10 000" in c.goal for c in checks)  # world18 has no PF (10 000) goal
 
 
-def test_paper_figures_only_where_known() -> None:
+def test_paper_figures_quote_both_tables() -> None:
+    from mepfrnn.results import PAPER_FIGURES, paper_ratio
+
     assert paper_figures("world27", "pfrnn").num_parameters == 465_392
-    assert paper_figures("labyrinth", "mepfrnn").num_parameters == 28_802
-    assert paper_figures("world10", "heavygru").model_dump() == {
-        "mse_c": None,
-        "fse": None,
-        "num_parameters": None,
-        "ms_per_step": None,
-    }
+    assert paper_figures("labyrinth", "mepfrnn").mse_c == "1.43 (13.27)"
+    assert paper_figures("world18", "mkf:10000").fse == "0.21 (0.11)"
+    assert paper_figures("world10", "pf:1000").mse_c is None  # the paper has no such row
+    for world, rows in PAPER_FIGURES.items():  # every row of Table 1 and Table 2, every world
+        assert set(rows) == {"mepfrnn", "pfrnn", "heavygru", "ensemblegru"} | {
+            "pf:200",
+            "mkf:50",
+            "pf:10000",
+            "mkf:10000",
+        }, world
+    # the paper's mePFRNN / PF (10 000) ratios: the targets of issue 11
+    expected = {"world10": 1.5, "world18": 2.27, "world27": 0.83, "labyrinth": 0.93}
+    for world, ratio in expected.items():
+        assert paper_ratio(world, "mepfrnn") == pytest.approx(ratio, abs=0.01)
+    assert paper_ratio("world10", "pf:1000") is None
 
 
 def test_splice_keeps_hand_written_text() -> None:
