@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
@@ -30,7 +31,10 @@ def test_bench_simulate_prints_its_figure() -> None:
     )
     assert result.returncode == 0, result.stderr
     assert "bench_simulate.py" in result.stdout
-    assert "50" in result.stdout and "s" in result.stdout
+    # the script saw the arguments and printed a measured time: "simulate 50 x 10 ... best T s"
+    match = re.search(r"simulate 50 x 10 on world10 .*best ([0-9.]+) s", result.stdout)
+    assert match is not None, result.stdout
+    assert 0 <= float(match.group(1)) < 60
 
 
 def test_bench_unknown_name_is_a_usage_error() -> None:

@@ -8,6 +8,7 @@ when Chromium still cannot be found afterwards.
 
 from __future__ import annotations
 
+import io
 import os
 import re
 import shutil
@@ -17,11 +18,22 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from PIL import Image
 
 from app.headless import wait_for
 from app.server import Lab, LabConfig
 
 pytestmark = pytest.mark.browser
+
+
+def _drawn_fraction(png: bytes) -> tuple[float, int]:
+    """The share of pixels that differ from the most common colour (the background), and the
+    number of distinct colours, of a PNG screenshot."""
+    image = Image.open(io.BytesIO(png)).convert("RGB")
+    counts = image.getcolors(maxcolors=image.width * image.height) or []
+    background = max(count for count, _ in counts)
+    return 1.0 - background / (image.width * image.height), len(counts)
+
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = Path("/usr/bin/chromium")
@@ -87,14 +99,13 @@ def test_page_renders_and_play_advances_time(chromium: Path, lab: Lab, tmp_path:
             assert wait_for(lambda: tab.frames_drawn > 0, timeout=30)
             page.get_by_text("Live numbers").first.wait_for(timeout=30_000)
 
-            # The canvas renders: a drawn world compresses far worse than an empty canvas
-            # (a uniform canvas of this size is a PNG of a few kB).
+            # The canvas renders the world: many colours, and much of it not background.
             time.sleep(2.0)
             canvas = page.locator("canvas").first
             box = canvas.bounding_box()
             assert box is not None and box["width"] > 300 and box["height"] > 300
-            shot = canvas.screenshot()
-            assert len(shot) > 15_000, f"the canvas looks blank ({len(shot)} bytes)"
+            drawn, colours = _drawn_fraction(canvas.screenshot())
+            assert colours > 50 and drawn > 0.05, f"the canvas looks blank ({drawn:.1%} drawn)"
 
             # Press Play in the browser: time advances on the server and in the page.
             assert tab.session.time == 1
@@ -111,7 +122,8 @@ def test_page_renders_and_play_advances_time(chromium: Path, lab: Lab, tmp_path:
             _close_notifications(page)
             time.sleep(1.0)
             page.screenshot(path=str(OUTPUT / "app.png"))
-            assert (OUTPUT / "app.png").stat().st_size > 10_000
+            drawn, _ = _drawn_fraction((OUTPUT / "app.png").read_bytes())
+            assert drawn > 0.05, f"the page screenshot looks blank ({drawn:.1%} drawn)"
             if os.environ.get("MEPFRNN_DOCS_SCREENSHOT"):
                 shutil.copy(OUTPUT / "app.png", REPO / "docs" / "app.png")
         finally:

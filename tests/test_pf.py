@@ -252,27 +252,56 @@ def test_beacon_grid_outside_the_world_is_blocked_and_finite() -> None:
     assert bool(torch.isfinite(torch.stack(grid.nearest(x, y, cell)[0])).all())
 
 
-@pytest.mark.parametrize("method", ["multinomial", "systematic"])
-@pytest.mark.parametrize("shape", [(3, 100), (4, 3000)])  # torch.multinomial and bucket paths
-def test_resampling_follows_the_weights(method: str, shape: tuple[int, int]) -> None:
-    batch, k = shape
-    g = torch.Generator().manual_seed(0)
-    weights = torch.rand(batch, k, generator=g) ** 4
+def _skewed_weights(batch: int, k: int, g: torch.Generator) -> torch.Tensor:
+    weights = torch.rand(batch, k, generator=g) ** 4  # far from uniform
     weights[1, : k // 2] = 0.0  # never drawn
     weights[2] = 0.0
     weights[2, 7] = 1.0  # always drawn
-    weights /= weights.sum(-1, keepdim=True)
-    counts = torch.zeros(batch * k)
+    return weights / weights.sum(-1, keepdim=True)
+
+
+@pytest.mark.parametrize("shape", [(3, 100), (4, 3000)])  # torch.multinomial and bucket paths
+def test_multinomial_resampling_passes_a_chi_square_test(shape: tuple[int, int]) -> None:
+    """Pooled copy counts against the exact multinomial expectation: Pearson's statistic is
+    chi-square with (cells - 1) degrees of freedom, so it stays within 6 standard deviations of
+    its mean; a resampler that ignored the weights would be off by orders of magnitude."""
+    batch, k = shape
+    g = torch.Generator().manual_seed(0)
+    weights = _skewed_weights(batch, k, g)
+    counts = torch.zeros(batch * k, dtype=torch.float64)
     draws = 200
     for _ in range(draws):
-        picked = ancestors(weights, method, g)
+        picked = ancestors(weights, "multinomial", g)
         assert picked.shape == (batch * k,)
         assert torch.equal(picked // k, torch.arange(batch).repeat_interleave(k))  # own row
-        counts.index_add_(0, picked, torch.ones(batch * k))
-    frequency = counts.view(batch, k) / (draws * k)
-    assert float(counts.view(batch, k)[1, : k // 2].sum()) == 0
-    assert float(frequency[2, 7]) == 1.0
-    assert torch.allclose(frequency, weights, atol=5 / math.sqrt(draws * k))
+        counts.index_add_(0, picked, torch.ones(batch * k, dtype=torch.float64))
+    counts = counts.view(batch, k)
+    assert float(counts[1, : k // 2].sum()) == 0 and float(counts[2, 7]) == draws * k
+    for row in (r for r in range(batch) if r != 2):  # row 2 has one certain particle
+        expected = weights[row].double() * draws * k
+        big = expected >= 5  # Pearson's approximation needs >= 5 expected per cell: the
+        observed = torch.cat([counts[row][big], counts[row][~big].sum().view(1)])  # rest pooled
+        expected = torch.cat([expected[big], expected[~big].sum().view(1)])
+        statistic = float(((observed - expected) ** 2 / expected).sum())
+        df = len(expected) - 1
+        assert abs(statistic - df) < 6 * math.sqrt(2 * df), (row, statistic, df)
+    uniform = torch.full((batch, k), 1 / k)  # the weights matter: a uniform resampler fails
+    wrong = ((counts[0] - uniform[0] * draws * k) ** 2 / (uniform[0] * draws * k)).sum()
+    assert float(wrong) > 10 * k
+
+
+@pytest.mark.parametrize("shape", [(3, 100), (4, 3000)])
+def test_systematic_resampling_copies_floor_or_ceil_of_k_w(shape: tuple[int, int]) -> None:
+    """Systematic resampling's defining property: particle j gets floor(K w_j) or
+    ceil(K w_j) copies, in every draw."""
+    batch, k = shape
+    g = torch.Generator().manual_seed(1)
+    weights = _skewed_weights(batch, k, g)
+    for _ in range(20):
+        copies = ancestors(weights, "systematic", g).bincount(minlength=batch * k).view(batch, k)
+        share = weights.double() * k
+        assert bool(((copies >= share.floor() - 1e-6) & (copies <= share.ceil() + 1e-6)).all())
+        assert bool((copies.sum(-1) == k).all())
 
 
 def test_multinomial_counts_have_multinomial_variance() -> None:
