@@ -155,14 +155,19 @@ class ParticleGRU(NeuralModel):
     def prepare(
         self, motions: torch.Tensor, measurements: torch.Tensor, context: Any
     ) -> StepInputs:
-        """Everything of (B, T, .) inputs that is the same for all particles, for all steps."""
+        """Everything of (B, T, .) inputs that is the same for all particles, for all steps.
+
+        Time goes first in memory, so each step's slice has strides that do not depend on T:
+        the compiled step, which is specialised on strides, then serves every sequence length
+        (the curriculum's growing ones, the lab's single steps) without recompiling."""
         cell, weight = self.encode_inputs(self.normalize(motions, measurements), context)
         h = self.hidden_size
         input_weight = torch.cat([self.gates.weight[:, h:], self.proposal.weight[:, h:]])
         bias = torch.cat([self.gates.bias, self.proposal.bias])
-        projected = F.linear(cell, input_weight, bias).unsqueeze(2)  # (B, T, 1, 4H)
+        projected = F.linear(cell.transpose(0, 1), input_weight, bias).unsqueeze(2)  # (T,B,1,4H)
         gates, proposal = projected.chunk(2, -1)
-        return StepInputs(gates.unbind(1), proposal.unbind(1), weight.unbind(1))
+        weight = weight.transpose(0, 1).contiguous()
+        return StepInputs(gates.unbind(0), proposal.unbind(0), weight.unbind(0))
 
     def _hidden_weights(self) -> _Weights:
         h, bn = self.hidden_size, self.batch_norm
