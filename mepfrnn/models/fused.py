@@ -170,6 +170,15 @@ def step_outputs(
     return particles, normalised, weights, pose_mean(particles, weights)
 
 
+def stream_step(
+    *args: object, width: float, height: float
+) -> tuple[CellOut, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """:func:`cell_step` and :func:`step_outputs` as one graph: the lab's one-step-at-a-time
+    path pays the compiled call's fixed overhead (guards, wrapper) once per step, not twice."""
+    out = cell_step(*args)  # type: ignore[arg-type]
+    return out, step_outputs(out.raw, out.log_weights, width, height)
+
+
 def compile_enabled() -> bool:
     """Fusion is on unless ``MEPFRNN_COMPILE=0`` (then the fused code runs eagerly)."""
     return os.environ.get("MEPFRNN_COMPILE", "1") != "0"
@@ -180,7 +189,7 @@ _BROKEN: list[str] = []  # why compiling failed on this machine, once known
 
 
 def compiled(name: str) -> Callable:
-    """The compiled version of ``cell_step`` or ``step_outputs`` (built on first use). Where
+    """The compiled version of ``cell_step`` or ``stream_step`` (built on first use). Where
     the compiler cannot run (no C++ compiler, an unsupported platform) the first call warns
     once and every call runs the same function eagerly."""
     if name not in _COMPILED:
@@ -189,21 +198,21 @@ def compiled(name: str) -> Callable:
         # Batch sizes differ (training, the tail batch, validation, the lab's batch 1) and so
         # do precisions and modes: room for all of them before dynamo gives up on a frame.
         torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 64)
-        function = {"cell_step": cell_step, "step_outputs": step_outputs}[name]
+        function = {"cell_step": cell_step, "stream_step": stream_step}[name]
         fast = torch.compile(function, dynamic=False)
 
-        def call(*args: object) -> object:
+        def call(*args: object, **kwargs: object) -> object:
             if _BROKEN:
-                return function(*args)
+                return function(*args, **kwargs)
             try:
-                return fast(*args)
+                return fast(*args, **kwargs)
             except torch._dynamo.exc.BackendCompilerFailed as error:
                 _BROKEN.append(str(error).splitlines()[0])
                 warnings.warn(
                     f"torch.compile failed ({_BROKEN[0]}); the neural filters run unfused",
                     stacklevel=2,
                 )
-                return function(*args)
+                return function(*args, **kwargs)
 
         _COMPILED[name] = call
     return _COMPILED[name]
@@ -213,5 +222,5 @@ def cell_function(fused: bool) -> Callable[..., CellOut]:
     return compiled("cell_step") if fused and compile_enabled() else cell_step
 
 
-def outputs_function(fused: bool) -> Callable:
-    return compiled("step_outputs") if fused and compile_enabled() else step_outputs
+def stream_function(fused: bool) -> Callable:
+    return compiled("stream_step") if fused and compile_enabled() else stream_step

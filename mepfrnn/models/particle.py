@@ -49,7 +49,7 @@ from mepfrnn.models.fused import (
     cell_function,
     counter_normal,
     counter_uniform,
-    outputs_function,
+    stream_function,
 )
 from mepfrnn.models.layers import PoseHead, pose_mean
 from mepfrnn.simulate import SimConfig
@@ -264,16 +264,15 @@ class ParticleGRU(NeuralModel):
             self._offset_cache = cached
         return cached
 
-    def _run_fused(
+    def _fused_args(
         self,
         state: ParticleState,
         inputs: StepInputs,
         t: int,
         params: CellParams,
         keys: torch.Tensor,
-    ) -> CellOut:
-        """Step t through the fused cell; keeps BatchNorm's running statistics in step."""
-        out = cell_function(True)(
+    ) -> tuple[object, ...]:
+        return (
             state.hidden,
             state.log_weights,
             inputs.gates[t],
@@ -285,12 +284,28 @@ class ParticleGRU(NeuralModel):
             self.increment_form,
             self.training,
         )
+
+    def _keep_running_stats(self, out: CellOut) -> None:
+        """BatchNorm's running statistics after a fused training step (the module's job in
+        the plain cell)."""
         if self.training:
             bn = self.batch_norm
             with torch.no_grad():
                 bn.running_mean.copy_(out.running_mean)
                 bn.running_var.copy_(out.running_var)
                 bn.num_batches_tracked.add_(1)
+
+    def _run_fused(
+        self,
+        state: ParticleState,
+        inputs: StepInputs,
+        t: int,
+        params: CellParams,
+        keys: torch.Tensor,
+    ) -> CellOut:
+        """Step t through the fused cell; keeps BatchNorm's running statistics in step."""
+        out = cell_function(True)(*self._fused_args(state, inputs, t, params, keys))
+        self._keep_running_stats(out)
         return out
 
     def step(
@@ -300,10 +315,12 @@ class ParticleGRU(NeuralModel):
         if self.fused:
             with self.precision_context():
                 keys = self._noise_keys(1)[0]
-                out = self._run_fused(state, inputs, 0, self._cell_params(), keys)
-            particles, log_weights, weights, estimate = outputs_function(True)(
-                out.raw, out.log_weights, self.head.width, self.head.height
-            )
+                args = self._fused_args(state, inputs, 0, self._cell_params(), keys)
+                out, outputs = stream_function(True)(
+                    *args, width=self.head.width, height=self.head.height
+                )
+            self._keep_running_stats(out)
+            particles, log_weights, weights, estimate = outputs
             hidden = out.hidden
         else:
             keys = self._noise_keys(1)[0]
