@@ -17,11 +17,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
-from app.filters import particle_range, title
+from app.filters import particle_range
 from app.playback import MAX_SPEED, MIN_SPEED
 from app.plots import ErrorPlot, css
 from app.session import MAX_SEED, Frame, parse_seed
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.kinds import title
 from mepfrnn.world import World
 
 if TYPE_CHECKING:

@@ -25,14 +25,15 @@ from enum import Enum
 
 import viser
 
-from app.filters import SlotConfig, title
+from app.filters import SlotConfig
 from app.history import Trajectory
 from app.panels import Panel, register_panel
 from app.session import parse_seed
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.failures import Failure, FailureSearch, failure_trajectory, find_failures
-from mepfrnn.filters.registry import build_filter
+from mepfrnn.kinds import title
 from mepfrnn.simulate import SimConfig
+from mepfrnn.specs import build_filter
 from mepfrnn.world import World
 
 log = logging.getLogger(__name__)

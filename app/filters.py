@@ -10,27 +10,13 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from mepfrnn.filters.base import COLORS, Color
 from mepfrnn.filters.registry import filter_kinds
-
-#: Neural kinds offered even before any model module or checkpoint exists.
-KNOWN_NEURAL_KINDS = ("mepfrnn", "mepfrnn-w", "pfrnn", "heavygru", "ensemblegru")
+from mepfrnn.kinds import NEURAL_KINDS
 
 #: Default particle count and slider range (min, max, step) of the classical filters.
 DEFAULT_PARTICLES = {"pf": 200, "mkf": 50}
 PARTICLE_RANGE = {"pf": (10, 2000, 10), "mkf": (5, 500, 5)}
 FALLBACK_RANGE = (1, 1000, 1)
-
-#: Display names in the GUI.
-TITLES = {
-    "pf": "PF",
-    "mkf": "MKF",
-    "mepfrnn": "mePFRNN",
-    "mepfrnn-w": "mePFRNN-W",
-    "pfrnn": "PFRNN",
-    "heavygru": "HeavyGRU",
-    "ensemblegru": "EnsembleGRU",
-}
 
 
 def classical_kinds() -> list[str]:
@@ -45,16 +31,8 @@ def neural_kinds() -> list[str]:
     from mepfrnn import models
 
     kinds = list(models.MODEL_CLASSES)
-    ordered = [k for k in KNOWN_NEURAL_KINDS if k in kinds]
+    ordered = [k for k in NEURAL_KINDS if k in kinds]
     return ordered + sorted(k for k in kinds if k not in ordered)
-
-
-def title(kind: str) -> str:
-    return TITLES.get(kind, kind)
-
-
-def color(kind: str) -> Color:
-    return COLORS.get(kind, (127, 127, 127))
 
 
 @dataclass(frozen=True)

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from app.filters import title
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters.base import Color, Filter
+from mepfrnn.kinds import title
 from mepfrnn.metrics import mse_c, squared_xy_error
 from mepfrnn.simulate import SimConfig, Trajectories, simulate
 from mepfrnn.world import World

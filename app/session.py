@@ -19,12 +19,13 @@ import numpy as np
 import torch
 
 from app.catalog import CheckpointCatalog, CheckpointChoice, WorldCatalog
-from app.filters import SlotConfig, default_slots, particle_range, title
+from app.filters import SlotConfig, default_slots, particle_range
 from app.history import FilterTrack, Trajectory
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters.base import Color
-from mepfrnn.filters.registry import build_filter
+from mepfrnn.kinds import title
 from mepfrnn.simulate import SimConfig
+from mepfrnn.specs import build_filter
 from mepfrnn.world import World
 
 log = logging.getLogger(__name__)

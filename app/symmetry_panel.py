@@ -24,7 +24,6 @@ import torch
 import viser
 import viser.uplot as uplot
 
-from app.filters import title
 from app.geometry import ARROW_FACES, ARROW_VERTICES, yaw_wxyz
 from app.history import FilterTrack, Trajectory
 from app.panels import Panel, register_panel
@@ -32,6 +31,7 @@ from app.plots import _Chart, css
 from app.scene import WALL_HEIGHT, Style
 from app.session import FilterFrame, Frame
 from mepfrnn.filters.base import Color
+from mepfrnn.kinds import title
 from mepfrnn.modes import DEFAULT_MAX_MODES, Modes, find_modes, mode_ambiguity
 from mepfrnn.symmetry import Symmetry, twin_poses, world_symmetries
 from mepfrnn.world import World

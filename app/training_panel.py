@@ -15,10 +15,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
-from app.filters import neural_kinds, title
+from app.filters import neural_kinds
 from app.plots import TrainingPlot
 from app.training import JobState, TrainingJob, TrainRequest
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.kinds import title
 from mepfrnn.world import World
 
 if TYPE_CHECKING:

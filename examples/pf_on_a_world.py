@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import argparse
 
-from mepfrnn.filters import build_filter
 from mepfrnn.metrics import mse_c
 from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.specs import build_filter
 from mepfrnn.world import get_world
 
 

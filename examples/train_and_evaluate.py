@@ -14,8 +14,8 @@ from pathlib import Path
 
 from mepfrnn.checkpoint import load_filter
 from mepfrnn.evaluate import evaluate_filters
-from mepfrnn.filters import build_filter
 from mepfrnn.simulate import simulate
+from mepfrnn.specs import build_filter
 from mepfrnn.train import TrainConfig, train
 from mepfrnn.world import get_world
 

@@ -13,8 +13,8 @@ import time
 import numpy as np
 import viser
 
-from mepfrnn.filters import build_filter
 from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.specs import build_filter
 from mepfrnn.world import get_world
 
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mepfrnn.atomic import atomic_write_text
-from mepfrnn.filters.base import COLORS
+from mepfrnn.kinds import COLORS
 from mepfrnn.models import MODEL_CLASSES
 from mepfrnn.plots import Series, plot_lines
 from mepfrnn.train import METRICS_NAME, EpochMetrics, read_metrics

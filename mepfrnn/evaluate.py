@@ -25,9 +25,10 @@ import torch
 from pydantic import BaseModel, Field
 
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.filters import Filter, build_filter
+from mepfrnn.filters import Filter
 from mepfrnn.metrics import fse, mse_c
 from mepfrnn.simulate import SimConfig, Trajectories
+from mepfrnn.specs import build_filter
 from mepfrnn.world import World
 
 #: Most particles (trajectories x particles per trajectory) filtered at once.

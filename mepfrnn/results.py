@@ -48,8 +48,10 @@ from mepfrnn.evaluate import (
     ResultRow,
     evaluate_filter,
 )
-from mepfrnn.filters import Filter, build_filter
+from mepfrnn.filters import Filter
+from mepfrnn.kinds import display_name, title
 from mepfrnn.simulate import SimConfig, Trajectories
+from mepfrnn.specs import build_filter
 from mepfrnn.world import World
 
 #: Neural filters of Table 1, in row order (shipped as ``checkpoints/<world>/<kind>/``).
@@ -69,26 +71,7 @@ NEAR_FACTOR = 2.0
 DEFAULT_TEST_SIZE = 10_000
 DEFAULT_SWEEP_TEST_SIZE = 1_000
 
-#: Display names of the filter kinds.
-DISPLAY_NAMES = {
-    "mepfrnn": "mePFRNN",
-    "mepfrnn-w": "mePFRNN-W",
-    "pfrnn": "PFRNN",
-    "heavygru": "HeavyGRU",
-    "ensemblegru": "EnsembleGRU",
-    "pf": "PF",
-    "mkf": "MKF",
-}
-
 Log = Callable[[str], None]
-
-
-def display_name(kind: str, particles: int | None = None) -> str:
-    """``PF (200)`` for the classical filters, ``mePFRNN`` for the neural ones."""
-    name = DISPLAY_NAMES.get(kind, kind)
-    if kind in ("pf", "mkf") and particles is not None:
-        return f"{name} ({_spaced(particles)})"
-    return name
 
 
 # --- the paper's figures -------------------------------------------------------------------
@@ -443,7 +426,7 @@ def check_goals(results: WorldResults) -> list[GoalCheck]:
     world = results.world
     checks: list[GoalCheck] = []
     for kind in MEPFRNN_KINDS:
-        name = DISPLAY_NAMES[kind]
+        name = title(kind)
         ours = results.row(kind)
         if ours is None:
             checks.append(
@@ -541,7 +524,6 @@ def table_rows(results: Sequence[FilterEvaluation]) -> list[ResultRow]:
 
 
 __all__ = [
-    "DISPLAY_NAMES",
     "MEPFRNN_KINDS",
     "PAPER_FIGURES",
     "PAPER_NOTE",
@@ -554,7 +536,6 @@ __all__ = [
     "ResultsConfig",
     "WorldResults",
     "check_goals",
-    "display_name",
     "evaluate_world",
     "load_results",
     "paper_figures",

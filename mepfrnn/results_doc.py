@@ -25,7 +25,7 @@ from mepfrnn.evaluate import (
     markdown_table,
     per_step_csv,
 )
-from mepfrnn.filters.base import COLORS
+from mepfrnn.kinds import COLORS
 from mepfrnn.results import (
     NEAR_FACTOR,
     PAPER_NOTE,

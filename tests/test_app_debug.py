@@ -20,9 +20,9 @@ from app.server import Lab, LabConfig
 from app.symmetry_panel import GHOST_STYLE, SymmetryPanel, mode_colors
 from mepfrnn.filters import registry
 from mepfrnn.filters.base import Filter
-from mepfrnn.filters.registry import build_filter
 from mepfrnn.modes import ambiguity, find_modes
 from mepfrnn.simulate import simulate
+from mepfrnn.specs import build_filter
 from mepfrnn.world import WORLDS_DIR
 
 TWINS = "/ext/symmetrypanel/twins"

@@ -27,10 +27,10 @@ from mepfrnn.checkpoint import (
     save_checkpoint,
 )
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.filters.registry import build_filter
 from mepfrnn.geometry import wrap_angle
 from mepfrnn.models.base import ModelConfig, NeuralFilter, NeuralModel, StepOutput
 from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.specs import build_filter
 from mepfrnn.world import World
 
 # --- tiny models --------------------------------------------------------------------------

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from mepfrnn.filters import build_filter
 from mepfrnn.filters.mkf import MKFConfig, MultiparticleKalmanFilter
 from mepfrnn.metrics import fse
 from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.specs import build_filter
 from mepfrnn.world import World, get_world
 
 SIM = SimConfig()

@@ -9,13 +9,13 @@ import pytest
 import torch
 
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.filters import build_filter
 from mepfrnn.filters.beacon_grid import DIRECT_MAX, BeaconGrid
 from mepfrnn.filters.pf import ParticleFilter, PFConfig
 from mepfrnn.filters.range_table import RangeTable
 from mepfrnn.filters.resampling import ancestors
 from mepfrnn.metrics import fse
 from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.specs import build_filter
 from mepfrnn.world import World, get_world
 
 SIM = SimConfig()

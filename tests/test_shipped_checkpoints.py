@@ -21,8 +21,8 @@ import torch
 
 from mepfrnn.checkpoint import CheckpointInfo, find_checkpoints, read_manifest
 from mepfrnn.data import load_or_simulate
-from mepfrnn.filters import build_filter
 from mepfrnn.metrics import mse_c
+from mepfrnn.specs import build_filter
 from mepfrnn.world import get_world
 
 REPO = Path(__file__).resolve().parents[1]

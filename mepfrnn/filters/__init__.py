@@ -1,6 +1,7 @@
-"""Filters: the one interface every filter implements, the classical filters and the registry."""
+"""Filters: the one interface every filter implements, the classical filters and their
+registry. (A spec string, classical or a checkpoint, becomes a filter in :mod:`mepfrnn.specs`.)"""
 
 from mepfrnn.filters.base import Filter, FilterOutput
-from mepfrnn.filters.registry import build_filter, register_filter
+from mepfrnn.filters.registry import register_filter
 
-__all__ = ["Filter", "FilterOutput", "build_filter", "register_filter"]
+__all__ = ["Filter", "FilterOutput", "register_filter"]

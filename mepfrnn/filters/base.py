@@ -22,21 +22,10 @@ from typing import ClassVar
 
 import torch
 
+from mepfrnn import kinds
+from mepfrnn.kinds import Color
 from mepfrnn.simulate import SimConfig
 from mepfrnn.world import World
-
-Color = tuple[int, int, int]
-
-#: The app's colour for every filter kind (RGB 0-255).
-COLORS: dict[str, Color] = {
-    "pf": (230, 126, 34),
-    "mkf": (142, 68, 173),
-    "mepfrnn": (41, 128, 185),
-    "mepfrnn-w": (232, 67, 147),
-    "pfrnn": (39, 174, 96),
-    "heavygru": (192, 57, 43),
-    "ensemblegru": (160, 110, 60),
-}
 
 
 @dataclass
@@ -67,7 +56,7 @@ class Filter(ABC):
 
     @property
     def color(self) -> Color:
-        return COLORS.get(self.kind, (127, 127, 127))
+        return kinds.color(self.kind)
 
     @property
     @abstractmethod

@@ -1,14 +1,14 @@
-"""Build any filter from a spec string: ``pf:200``, ``mkf:50``, or a checkpoint directory.
+"""The classical filters by kind: ``pf``, ``mkf``, built from a particle count.
 
 Filter modules register a factory with :func:`register_filter`; the registry imports the
-modules listed in ``FILTER_MODULES`` on first use, so adding a filter is one line there.
+modules listed in ``FILTER_MODULES`` on first use, so adding a filter is one line there. Specs
+that name a checkpoint are resolved above this package, in :mod:`mepfrnn.specs`.
 """
 
 from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from pathlib import Path
 
 import torch
 
@@ -47,31 +47,20 @@ def filter_kinds() -> list[str]:
     return sorted(_FACTORIES)
 
 
-def build_filter(
-    spec: str, world: World, sim: SimConfig | None = None, device: torch.device | str = "cpu"
+def build_classical(
+    kind: str, count: str, spec: str, world: World, sim: SimConfig, device: torch.device
 ) -> Filter:
-    """A filter from ``kind[:particles]`` or from a checkpoint directory path."""
-    sim = sim or SimConfig()
-    device = torch.device(device)
+    """A registered classical filter from its spec's parts (``count`` may be empty: the
+    filter's default particle count). Checkpoints are :mod:`mepfrnn.specs`' business."""
     _load_modules()
-    kind, _, count = spec.partition(":")
-    if kind in _FACTORIES:
-        particles: int | None = None
-        if count:
-            try:
-                particles = int(count)
-            except ValueError:
-                raise MepfrnnError(
-                    f"filter '{spec}': particle count '{count}' is not an integer"
-                ) from None
-            if particles <= 0:
-                raise MepfrnnError(f"filter '{spec}': particle count must be positive")
-        return _FACTORIES[kind](world, sim, particles, device)
-    if Path(spec).exists():
-        from mepfrnn.checkpoint import load_filter
-
-        return load_filter(Path(spec), world, device=device)
-    raise MepfrnnError(
-        f"unknown filter '{spec}': use one of {', '.join(filter_kinds())} "
-        "(optionally ':<particles>') or a checkpoint directory"
-    )
+    particles: int | None = None
+    if count:
+        try:
+            particles = int(count)
+        except ValueError:
+            raise MepfrnnError(
+                f"filter '{spec}': particle count '{count}' is not an integer"
+            ) from None
+        if particles <= 0:
+            raise MepfrnnError(f"filter '{spec}': particle count must be positive")
+    return _FACTORIES[kind](world, sim, particles, device)
