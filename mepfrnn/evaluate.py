@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import io
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 
 import torch
@@ -200,10 +201,27 @@ def evaluate_filters(
     """:func:`evaluate_filter` for each filter (``options``: batch_size, seed,
     timing_trajectories); each evaluation's ``per_step_error`` is that filter's error curve."""
     names = specs if specs is not None else [""] * len(filters)
-    return [
+    evaluations = [
         evaluate_filter(f, trajectories, spec=spec, **options)  # type: ignore[arg-type]
         for f, spec in zip(filters, names, strict=True)
     ]
+    unique_labels([e.row for e in evaluations])
+    return evaluations
+
+
+def unique_labels(rows: Sequence[ResultRow]) -> None:
+    """Make every row's ``filter`` label unique, in place: two checkpoints of one kind (both
+    "mepfrnn (30)") get their spec appended, and a spec given twice a running number, so table
+    rows and per_step.csv columns can be told apart."""
+    counts = Counter(row.filter for row in rows)
+    for row in rows:
+        if counts[row.filter] > 1:
+            row.filter = f"{row.filter} [{row.spec}]"
+    seen: Counter[str] = Counter()
+    for row in rows:
+        seen[row.filter] += 1
+        if seen[row.filter] > 1:
+            row.filter = f"{row.filter} #{seen[row.filter]}"
 
 
 def _std(values: torch.Tensor) -> float:

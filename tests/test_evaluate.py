@@ -121,6 +121,14 @@ def test_per_step_curves_of_several_filters(world: World, data: Trajectories) ->
     assert [e.row.spec for e in both] == ["a", "b"]
     assert both[0].per_step_error == pytest.approx(curve.tolist())
     assert both[0].per_step_error == both[1].per_step_error
+    # two filters of one kind and name: labels made unique from their specs
+    labels = [e.row.filter for e in both]
+    assert len(set(labels)) == 2 and labels[0].endswith("[a]") and labels[1].endswith("[b]")
+    from mepfrnn.evaluate import per_step_csv
+
+    assert per_step_csv(both).splitlines()[0] == ",".join(["step", *labels])
+    same = evaluate_filters([drift, Drift(world)], data, ["a", "a"], timing_trajectories=0)
+    assert len({e.row.filter for e in same}) == 2  # even the same spec twice
 
 
 def test_timing_streams_one_trajectory(world: World, data: Trajectories) -> None:
