@@ -122,6 +122,7 @@ FAST_RECIPE: dict[str, Any] = {
     "lr": 2e-3,
     "lr_schedule": "cosine",
     "warmup_steps": 20,
+    "curriculum_steps": 20,
 }
 
 
