@@ -1,6 +1,6 @@
 """The Lab tab's GUI: world, trajectory, time, filters, live numbers and the error plot.
 
-Every callback runs through ``tab.guarded`` (user errors become notifications, never crashes)
+Every callback runs through ``ctx.guarded`` (user errors become notifications, never crashes)
 and under the session lock. While the controls mirror the session into the widgets
 (``_syncing``), the widgets' own callbacks ignore the echo.
 """
@@ -12,21 +12,18 @@ import math
 import random
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import viser
 
 from app.filters import particle_range
+from app.panels import PanelContext
 from app.playback import MAX_SPEED, MIN_SPEED
 from app.plots import ErrorPlot, css
 from app.session import MAX_SEED, Frame, parse_seed
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.kinds import title
 from mepfrnn.world import World
-
-if TYPE_CHECKING:
-    from app.tab import Tab
 
 NO_CHECKPOINT = "(none fits this world: train one)"
 BACK, FORWARD = "◀ Back", "Forward ▶"
@@ -62,16 +59,16 @@ class _SlotWidgets:
 class LabControls:
     """Builds the Lab tab and keeps it in sync with the session."""
 
-    def __init__(self, tab: Tab) -> None:
-        self.tab = tab
-        self.session = tab.session
-        self.gui = tab.client.gui
+    def __init__(self, ctx: PanelContext) -> None:
+        self.ctx = ctx
+        self.session = ctx.session
+        self.gui = ctx.gui
         self._syncing = False
         self._picking = False
         gui = self.gui
 
         with gui.add_folder("World"):
-            self.world = gui.add_dropdown("World", tuple(tab.lab.worlds.names()) or ("-",))
+            self.world = gui.add_dropdown("World", tuple(ctx.catalogs.worlds.names()) or ("-",))
             self.world_info = gui.add_markdown("")
             self.upload = gui.add_upload_button(
                 "Add a world file",
@@ -93,7 +90,7 @@ class LabControls:
             self.stepper = gui.add_button_group("", (BACK, FORWARD))
             self.time = gui.add_slider("Time step", 1, self.session.steps, 1, 1)
             self.speed = gui.add_slider(
-                "Speed (steps/s)", MIN_SPEED, MAX_SPEED, 0.5, tab.player.speed
+                "Speed (steps/s)", MIN_SPEED, MAX_SPEED, 0.5, ctx.player.speed
             )
         with gui.add_folder("Filters"):
             self.slots = {kind: _SlotWidgets(self, kind) for kind in self.session.slots}
@@ -111,7 +108,7 @@ class LabControls:
     # --- callbacks --------------------------------------------------------------------------
 
     def _wire(self) -> None:
-        tab, s = self.tab, self.session
+        ctx, s = self.ctx, self.session
 
         def on(handle: object, fn: Callable[[], object], event: str = "on_update") -> None:
             getattr(handle, event)(lambda _: self._callback(fn))
@@ -121,10 +118,10 @@ class LabControls:
         on(self.new, lambda: s.new_trajectory(parse_seed(self.seed.value)), "on_click")
         on(self.random, self._random_seed, "on_click")
         on(self.pick, self._toggle_pick, "on_click")
-        on(self.play, tab.player.toggle, "on_click")
+        on(self.play, ctx.player.toggle, "on_click")
         on(self.stepper, self._step, "on_click")
         on(self.time, lambda: s.seek(int(self.time.value)))
-        on(self.speed, lambda: tab.player.set_speed(float(self.speed.value)))
+        on(self.speed, lambda: ctx.player.set_speed(float(self.speed.value)))
         for kind, w in self.slots.items():
             on(w.toggle, lambda k=kind, w=w: s.configure(k, enabled=w.toggle.value))
             if w.particles is not None:
@@ -136,11 +133,11 @@ class LabControls:
         with self.session.lock:
             if self._syncing:
                 return
-            self.tab.guarded(fn)
+            self.ctx.guarded(fn)
             self.sync()  # whatever happened, show the session's real state
 
     def _step(self) -> None:
-        self.tab.player.pause()
+        self.ctx.player.pause()
         self.session.step(-1 if self.stepper.value == BACK else +1)
 
     def _particles(self, kind: str, w: _SlotWidgets) -> None:
@@ -165,9 +162,11 @@ class LabControls:
 
     def _upload(self) -> None:
         upload = self.upload.value
-        world = self.tab.lab.worlds.add_file(upload.name, upload.content)  # other tabs: monitor
+        world = self.ctx.catalogs.worlds.add_file(
+            upload.name, upload.content
+        )  # other tabs: monitor
         self.session.set_world(world.name)
-        self.tab.notify(
+        self.ctx.notify(
             "World added", f"{upload.name} saved; now showing '{world.name}'.", error=False
         )
 
@@ -176,13 +175,13 @@ class LabControls:
 
     def set_picking(self, picking: bool) -> None:
         """Arm (or disarm) one click on the map that chooses the next start."""
-        scene = self.tab.client.scene
+        scene = self.ctx.scene
         if picking == self._picking:
             return
         self._picking = picking
         if picking:
             scene.on_click()(self._on_map_click)
-            self.tab.notify("Pick a start", "Click a free spot on the floor.", error=False)
+            self.ctx.notify("Pick a start", "Click a free spot on the floor.", error=False)
         else:
             scene.remove_click_callback(self._on_map_click)
         self.pick.label = "Cancel picking" if picking else "Pick start on map"
@@ -207,7 +206,7 @@ class LabControls:
             self._syncing = True
             try:
                 s = self.session
-                names = tuple(self.tab.lab.worlds.names())
+                names = tuple(self.ctx.catalogs.worlds.names())
                 if s.world is not None:
                     options = names if s.world.name in names else (*names, s.world.name)
                     if tuple(self.world.options) != options:
@@ -218,14 +217,14 @@ class LabControls:
                 self.time.max = s.steps
                 self.time.value = s.time
                 self.sync_slots()
-                self.sync_play(self.tab.player.playing)
+                self.sync_play(self.ctx.player.playing)
             finally:
                 self._syncing = False
 
     def sync_slots(self) -> None:
         with self.session.lock:
             syncing, self._syncing = self._syncing, True
-            root = self.tab.lab.checkpoints.root
+            root = self.ctx.catalogs.checkpoints.root
             try:
                 for kind, w in self.slots.items():
                     slot = self.session.slots[kind]

@@ -115,7 +115,7 @@ class FailuresPanel(Panel):
     icon = "BUG"
 
     def build(self) -> None:
-        gui = self.tab.client.gui
+        gui = self.ctx.gui
         self.job: SearchJob | None = None
         self._thread: threading.Thread | None = None
         self._kinds: dict[str, str] = {}
@@ -164,7 +164,7 @@ class FailuresPanel(Panel):
         self.status.content = f"No search yet in **{html.escape(world.name)}**."
 
     def on_slots(self) -> None:
-        tracks = self.tab.session.tracks
+        tracks = self.ctx.session.tracks
         self._kinds = {title(kind): kind for kind in tracks}
         options = tuple(self._kinds) or (NO_FILTER,)
         if tuple(self.filter.options) != options:
@@ -177,8 +177,8 @@ class FailuresPanel(Panel):
     # --- actions (GUI callbacks, under the session lock) ------------------------------------
 
     def _callback(self, fn: Callable[[], None]) -> None:
-        with self.tab.session.lock:
-            self.tab.guarded(fn)
+        with self.ctx.session.lock:
+            self.ctx.guarded(fn)
 
     @property
     def running(self) -> bool:
@@ -190,7 +190,7 @@ class FailuresPanel(Panel):
             raise MepfrnnError("a failure search is already running in this tab: cancel it first")
         n = parse_count(self.count.value)
         seed = parse_seed(self.seed.value)
-        session = self.tab.session
+        session = self.ctx.session
         kind = self._kinds.get(self.filter.value)
         track = session.tracks.get(kind) if kind is not None else None
         if kind is None or track is None or session.world is None:
@@ -226,7 +226,7 @@ class FailuresPanel(Panel):
         """Show one failure: its trajectory regenerated, every filter replayed on it (with the
         failure's filter seed), at the step where the searched filter committed to the twin."""
         job = self.job
-        session = self.tab.session
+        session = self.ctx.session
         if job is None or job.result is None or session.world is None:
             raise MepfrnnError("this failure belongs to an old search: run the search again")
         search = job.result
@@ -248,11 +248,11 @@ class FailuresPanel(Panel):
         trajectory = Trajectory.from_batch(
             sims, seed=failure.batch_seed, filter_seed=failure.filter_seed
         )
-        self.tab.player.pause()
+        self.ctx.player.pause()
         self.loaded = failure
         session.show_trajectory(trajectory, time=failure.commit_step + 1)
-        self.tab.controls.sync()
-        self.tab.notify(
+        self.ctx.resync()
+        self.ctx.notify(
             "Failure loaded",
             f"{job.label}, trajectory #{failure.index}: on the {failure.twin} twin from step "
             f"{failure.commit_step + 1} (shown now).",
@@ -275,7 +275,7 @@ class FailuresPanel(Panel):
         result: FailureSearch | None = None
         error: str | None = None
         try:
-            filt = build_filter(job.spec, job.world, job.sim, device=self.tab.session.device)
+            filt = build_filter(job.spec, job.world, job.sim, device=self.ctx.session.device)
             result = find_failures(
                 filt, job.n, seed=job.seed, progress=progress, chunk_size=CHUNK_SIZE
             )
@@ -287,7 +287,7 @@ class FailuresPanel(Panel):
         except Exception as problem:  # a bug: report it, keep serving
             log.exception("failure search failed")
             state, error = SearchState.FAILED, f"{type(problem).__name__}: {problem}"
-        with self.tab.session.lock:  # the job ends once its results are shown
+        with self.ctx.session.lock:  # the job ends once its results are shown
             job.result, job.error, job.finished = result, error, time.monotonic()
             if job is self.job:  # not superseded by a world switch
                 self._finish(job, state)
@@ -301,16 +301,16 @@ class FailuresPanel(Panel):
             assert job.result is not None
             self._show_results(job, job.result)
             found = len(job.result.failures)
-            self.tab.notify(
+            self.ctx.notify(
                 "Failure search finished",
                 f"{job.label}: {found} of {job.n} trajectories ended on a wrong twin.",
                 error=False,
             )
         elif state is SearchState.FAILED:
             self.progress.value = 0.0
-            self.tab.notify("Failure search failed", job.error or "unknown error")
+            self.ctx.notify("Failure search failed", job.error or "unknown error")
         else:
-            self.tab.notify("Failure search cancelled", job.label, error=False)
+            self.ctx.notify("Failure search cancelled", job.label, error=False)
 
     # --- showing ----------------------------------------------------------------------------
 
@@ -349,7 +349,7 @@ class FailuresPanel(Panel):
             f"{_count(len(failures), 'failure')} of {html.escape(job.label)} (trajectory, "
             f"twin, final error, commit step); click one to load it at its commit step.{listed}"
         )
-        gui = self.tab.client.gui
+        gui = self.ctx.gui
         with self.results:
             for failure in failures[:MAX_LISTED]:
                 button = gui.add_button(

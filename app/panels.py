@@ -4,12 +4,15 @@ An extension is one module that defines a :class:`Panel` subclass decorated with
 :func:`register_panel` and is listed in ``PANEL_MODULES``. Each tab then builds one instance in
 its own GUI tab and forwards the session's events to it *inside the same atomic batch* as the
 main scene, so an extension's drawings never lag a step behind. A panel draws scene nodes
-under ``/ext/<panel name>/`` (use :meth:`Panel.node`) and reaches everything through its
-:class:`~app.tab.Tab`:
+under ``/ext/<panel name>/`` (use :meth:`Panel.node`) and reaches what it may use through
+one narrow :class:`PanelContext` (never the tab, the lab or its sibling panels):
 
-* ``tab.session`` (world, trajectory, tracks, ``seek``, ``new_trajectory``, ``frame()``),
-* ``tab.client`` (its ``gui``/``scene``), ``tab.lab`` (shared catalogs and job manager),
-* ``tab.notify(...)`` and ``tab.guarded(fn)`` (run a callback, notifying instead of raising).
+* ``ctx.session`` (world, trajectory, tracks, ``seek``, ``new_trajectory``, ``frame()``),
+* ``ctx.gui``, ``ctx.scene`` (viser's) and ``ctx.atomic()``; ``ctx.view`` (the main scene
+  drawing, e.g. ``recolor_cloud``); ``ctx.player`` (the clock),
+* ``ctx.notify(...)``, ``ctx.guarded(fn)`` (run a callback, notifying instead of raising) and
+  ``ctx.resync()`` (bring the Lab tab's controls up to date after changing the session),
+* ``ctx.catalogs`` (the server's shared worlds, checkpoints and training jobs).
 
 Example::
 
@@ -17,7 +20,7 @@ Example::
     class SymmetryPanel(Panel):
         title = "Symmetry"
         def build(self) -> None:
-            self.readout = self.tab.client.gui.add_markdown("...")
+            self.readout = self.ctx.gui.add_markdown("...")
         def on_frame(self, frame: Frame) -> None:
             ...
 """
@@ -25,16 +28,48 @@ Example::
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING, ClassVar
+from collections.abc import Callable
+from contextlib import AbstractContextManager
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
-from app.session import Frame
+import viser
+
+from app.catalog import CheckpointCatalog, WorldCatalog
+from app.playback import Player
+from app.scene import SceneView
+from app.session import Frame, Session
+from app.training import JobManager
 from mepfrnn.world import World
-
-if TYPE_CHECKING:
-    from app.tab import Tab
 
 #: Modules that register panels; adding an extension is one line here.
 PANEL_MODULES: list[str] = ["app.symmetry_panel", "app.failures_panel"]
+
+
+@dataclass(frozen=True)
+class Catalogs:
+    """What the server shares between tabs."""
+
+    worlds: WorldCatalog
+    checkpoints: CheckpointCatalog
+    jobs: JobManager
+
+
+@dataclass(frozen=True)
+class PanelContext:
+    """Everything a panel of one browser tab may use (see the module docstring)."""
+
+    session: Session
+    gui: viser.GuiApi
+    scene: viser.SceneApi
+    atomic: Callable[[], AbstractContextManager[Any]]
+    view: SceneView
+    player: Player
+    catalogs: Catalogs
+    notify: Callable[..., None]
+    guarded: Callable[..., Any]
+    resync: Callable[[], None]
+
 
 _PANELS: list[type[Panel]] = []
 _loaded = False
@@ -46,8 +81,8 @@ class Panel:
     title: ClassVar[str] = "Extra"
     icon: ClassVar[str | None] = None  # a viser icon name, e.g. "SEARCH"
 
-    def __init__(self, tab: Tab) -> None:
-        self.tab = tab
+    def __init__(self, ctx: PanelContext) -> None:
+        self.ctx = ctx
 
     @property
     def name(self) -> str:

@@ -11,42 +11,17 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from dataclasses import dataclass, field
-from pathlib import Path
 
-import torch
 import viser
 
 from app.catalog import CheckpointCatalog, WorldCatalog
+from app.config import LabConfig
 from app.scene import configure_lighting, top_down_pose
 from app.tab import Tab
 from app.training import JobManager, JobState, TrainingJob
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.simulate import SimConfig
-from mepfrnn.world import WORLDS_DIR
 
 log = logging.getLogger(__name__)
-
-DEFAULT_WORLD = "world10"
-
-
-@dataclass
-class LabConfig:
-    """How the lab server runs (the ``mepfrnn serve`` options and a few for tests)."""
-
-    host: str = "127.0.0.1"
-    port: int = 8080
-    worlds_dir: Path = WORLDS_DIR
-    checkpoints_dir: Path = Path("checkpoints")
-    logs_dir: Path = Path("runs") / "lab-jobs"
-    data_dir: Path = Path("data")  # simulated data sets of training jobs (cached)
-    sim: SimConfig = field(default_factory=SimConfig)
-    device: str = "cpu"
-    default_world: str = DEFAULT_WORLD
-    prefetch: bool = True  # record filter history ahead while a tab is idle
-    poll_interval: float = 0.5
-    max_jobs: int = 2
-    verbose: bool = False
 
 
 class Lab:
@@ -71,7 +46,6 @@ class Lab:
         self._stop = threading.Event()
         self._known_world_errors = dict(self.worlds.errors())
         self._seen_versions = (self.worlds.version, self.checkpoints.version)
-        torch.set_num_threads(1)  # many small per-step ops: threads only add overhead
         self.server = viser.ViserServer(
             host=self.config.host,
             port=self.config.port,

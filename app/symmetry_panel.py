@@ -179,7 +179,7 @@ class SymmetryPanel(Panel):
     icon = "GHOST"
 
     def build(self) -> None:
-        gui = self.tab.client.gui
+        gui = self.ctx.gui
         self._symmetries: list[Symmetry] = []
         self._ghosts: viser.BatchedMeshHandle | None = None
         self._twins: TrajectoryTwins | None = None
@@ -229,7 +229,7 @@ class SymmetryPanel(Panel):
         self._symmetries = world_symmetries(world)
 
     def on_slots(self) -> None:
-        tracks = self.tab.session.tracks
+        tracks = self.ctx.session.tracks
         self._mode_kinds = {
             title(kind): kind for kind, t in tracks.items() if t.particles is not None
         }
@@ -277,7 +277,7 @@ class SymmetryPanel(Panel):
             self._ghosts.batched_opacities = opacities
             return
         self._remove_ghosts()
-        self._ghosts = self.tab.client.scene.add_batched_meshes_simple(
+        self._ghosts = self.ctx.scene.add_batched_meshes_simple(
             self.node("twins"),
             ARROW_VERTICES * (style.marker * 1.15),
             ARROW_FACES,
@@ -295,7 +295,7 @@ class SymmetryPanel(Panel):
     def _trajectory_twins(self, world: World) -> TrajectoryTwins:
         """The twins of every true pose of the shown trajectory, in one vectorised call per
         trajectory (scrubbing and replays then cost a lookup)."""
-        trajectory = self.tab.session.trajectory
+        trajectory = self.ctx.session.trajectory
         assert trajectory is not None
         cached = self._twins
         if cached is None or cached.trajectory is not trajectory:
@@ -330,7 +330,7 @@ class SymmetryPanel(Panel):
         return [f for f in with_particles if f.slot == kind]
 
     def _draw_modes(self, frame: Frame) -> None:
-        scene = self.tab.scene
+        scene = self.ctx.view
         coloured = self._mode_slots(frame)
         for kind in self._recolored - {f.slot for f in coloured}:
             scene.recolor_cloud(kind, None)
@@ -353,11 +353,11 @@ class SymmetryPanel(Panel):
             self._labels.pop(key).remove()
         labelled = {k.split("/")[0] for k in wanted}
         for slot in {k.split("/")[0] for k in gone} - labelled:  # its (implicit) parent too
-            self.tab.client.scene.remove_by_name(self.node(f"modes/{slot}"))
+            self.ctx.scene.remove_by_name(self.node(f"modes/{slot}"))
         for key, (text, position) in wanted.items():
             label = self._labels.get(key)
             if label is None:
-                self._labels[key] = self.tab.client.scene.add_label(
+                self._labels[key] = self.ctx.scene.add_label(
                     self.node(f"modes/{key}"),
                     text,
                     position=position,
@@ -372,7 +372,7 @@ class SymmetryPanel(Panel):
 
     def curves(self, frame: Frame) -> dict[str, AmbiguityCurve]:
         """Up-to-date ambiguity curves of the frame's particle filters, by slot."""
-        tracks = self.tab.session.tracks
+        tracks = self.ctx.session.tracks
         out: dict[str, AmbiguityCurve] = {}
         for f in frame.filters:
             track = tracks.get(f.slot)
@@ -399,16 +399,16 @@ class SymmetryPanel(Panel):
     # --- GUI --------------------------------------------------------------------------------
 
     def _callback(self, fn: Callable[[], None]) -> None:
-        with self.tab.session.lock:
+        with self.ctx.session.lock:
             if not self._syncing:
-                self.tab.guarded(fn)
+                self.ctx.guarded(fn)
 
     def _redraw(self) -> None:
-        session = self.tab.session
+        session = self.ctx.session
         if session.world is None or session.trajectory is None:
             return
         frame = session.frame()
-        with self.tab.client.atomic():
+        with self.ctx.atomic():
             self.on_frame(frame)
 
 

@@ -9,22 +9,33 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import viser
 
+from app.catalog import CheckpointCatalog, WorldCatalog
+from app.config import LabConfig
 from app.controls import LabControls
-from app.panels import Panel, panel_classes
+from app.panels import Catalogs, Panel, PanelContext, panel_classes
 from app.playback import Player
 from app.scene import CameraFraming, SceneView, frame_camera
 from app.session import Frame, Session, SessionListener
+from app.training import JobManager, TrainingJob
 from app.training_panel import TrainingPanel
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.world import World
 
-if TYPE_CHECKING:
-    from app.server import Lab
-    from app.training import TrainingJob
+
+class LabServices(Protocol):
+    """What a tab needs of the server (:class:`app.server.Lab` provides it)."""
+
+    config: LabConfig
+    worlds: WorldCatalog
+    checkpoints: CheckpointCatalog
+    jobs: JobManager
+
+    def default_world(self) -> str: ...
+
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +52,7 @@ class Notice:
 class Tab(SessionListener):
     """Everything one connected browser tab owns."""
 
-    def __init__(self, lab: Lab, client: viser.ClientHandle) -> None:
+    def __init__(self, lab: LabServices, client: viser.ClientHandle) -> None:
         self.lab = lab
         self.client = client
         self.notices: list[Notice] = []
@@ -58,14 +69,15 @@ class Tab(SessionListener):
             client.gui.main_panel.dock_right()
             client.gui.main_panel.set_width(380)
             tabs = client.gui.add_tab_group()
+            context = self.panel_context()
             with tabs.add_tab("Lab", viser.Icon.MAP):
-                self.controls = LabControls(self)
+                self.controls = LabControls(context)
             with tabs.add_tab("Training", viser.Icon.BRAIN):
-                self.training = TrainingPanel(self)
+                self.training = TrainingPanel(context)
             for cls in panel_classes():
                 icon = getattr(viser.Icon, cls.icon) if cls.icon else None
                 with tabs.add_tab(cls.title, icon):
-                    panel = cls(self)
+                    panel = cls(context)
                     self.guarded(panel.build)
                     self.panels.append(panel)
             self.session.listeners.append(self)
@@ -73,6 +85,22 @@ class Tab(SessionListener):
             self.guarded(lambda: self.session.set_world(lab.default_world()))
             self.controls.sync()
             self._notify_bad_worlds()
+
+    def panel_context(self) -> PanelContext:
+        """The narrow view of this tab that its panels get."""
+        lab = self.lab
+        return PanelContext(
+            session=self.session,
+            gui=self.client.gui,
+            scene=self.client.scene,
+            atomic=self.client.atomic,
+            view=self.scene,
+            player=self.player,
+            catalogs=Catalogs(lab.worlds, lab.checkpoints, lab.jobs),
+            notify=self.notify,
+            guarded=self.guarded,
+            resync=lambda: self.controls.sync(),  # built after the context
+        )
 
     # --- session events (all under the session lock) ----------------------------------------
 

@@ -10,20 +10,17 @@ import html
 import math
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 import viser
 
 from app.filters import neural_kinds
+from app.panels import PanelContext
 from app.plots import TrainingPlot
 from app.training import JobState, TrainingJob, TrainRequest
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.kinds import title
 from mepfrnn.world import World
-
-if TYPE_CHECKING:
-    from app.tab import Tab
 
 NO_JOB = "(no jobs yet)"
 STATE_COLORS = {
@@ -37,15 +34,15 @@ STATE_COLORS = {
 class TrainingPanel:
     """Widgets of the Training tab of one browser tab."""
 
-    def __init__(self, tab: Tab) -> None:
-        self.tab = tab
-        self.jobs = tab.lab.jobs
-        gui = tab.client.gui
+    def __init__(self, ctx: PanelContext) -> None:
+        self.ctx = ctx
+        self.jobs = ctx.catalogs.jobs
+        gui = ctx.gui
         self._syncing = False
         self._announced: set[int] = set()
         kinds = neural_kinds()
         with gui.add_folder("New job"):
-            self.world = gui.add_dropdown("World", tuple(tab.lab.worlds.names()) or ("-",))
+            self.world = gui.add_dropdown("World", tuple(ctx.catalogs.worlds.names()) or ("-",))
             self.model = gui.add_dropdown(
                 "Model", tuple(kinds) or ("-",), hint=", ".join(title(k) for k in kinds)
             )
@@ -84,10 +81,10 @@ class TrainingPanel:
         on(self.follow, self.show_jobs)
 
     def _callback(self, fn: Callable[[], object]) -> None:
-        with self.tab.session.lock:
+        with self.ctx.session.lock:
             if self._syncing:
                 return
-            self.tab.guarded(fn)
+            self.ctx.guarded(fn)
 
     # --- actions ----------------------------------------------------------------------------
 
@@ -99,8 +96,8 @@ class TrainingPanel:
         """The form as a validated request (nonsense values raise one clear line)."""
         name = self.world.value
         try:
-            self.tab.lab.worlds.get(name)
-            path = self.tab.lab.worlds.path(name)
+            self.ctx.catalogs.worlds.get(name)
+            path = self.ctx.catalogs.worlds.path(name)
         except MepfrnnError as error:
             raise MepfrnnError(f"cannot train on '{name}': {error}") from None
         for label, value in (
@@ -138,14 +135,14 @@ class TrainingPanel:
         self._follow(job)
         if job.state is JobState.FAILED:
             raise MepfrnnError(f"{job.label} could not start: {job.error}")
-        self.tab.notify("Training started", f"{job.label} ({job.budget})", error=False)
+        self.ctx.notify("Training started", f"{job.label} ({job.budget})", error=False)
 
     def _cancel(self) -> None:
         job = self._followed()
         if job is None:
             raise MepfrnnError("no job selected")
         self.jobs.cancel(job.id)
-        self.tab.notify(
+        self.ctx.notify(
             "Cancelling", f"{job.label}: stopping (its best checkpoint so far stays)", error=False
         )
 
@@ -171,7 +168,7 @@ class TrainingPanel:
             self.world.value = world.name
 
     def show_worlds(self) -> None:
-        names = tuple(self.tab.lab.worlds.names()) or ("-",)
+        names = tuple(self.ctx.catalogs.worlds.names()) or ("-",)
         if tuple(self.world.options) != names:
             self.world.options = names
 
@@ -230,14 +227,14 @@ class TrainingPanel:
             return
         self._announced.add(job.id)
         if job.state is JobState.FAILED:
-            self.tab.notify("Training failed", f"{job.label}: {job.error}")
+            self.ctx.notify("Training failed", f"{job.label}: {job.error}")
             return
         where = ""
-        world = self.tab.session.world
+        world = self.ctx.session.world
         if job.has_checkpoint and world is not None and world.name == job.request.world:
             where = f" Its checkpoint is in the {title(job.request.model)} menu."
         verb = "finished" if job.state is JobState.DONE else "cancelled"
-        self.tab.notify(f"Training {verb}", f"{job.label} {verb}.{where}", error=False)
+        self.ctx.notify(f"Training {verb}", f"{job.label} {verb}.{where}", error=False)
 
 
 def jobs_html(jobs: list[TrainingJob]) -> str:

@@ -360,11 +360,11 @@ def test_extension_panels_get_frames_in_the_same_batch(lab: Lab) -> None:
         title = "Probe"
 
         def build(self) -> None:
-            self.text = self.tab.client.gui.add_markdown("probe")
+            self.text = self.ctx.gui.add_markdown("probe")
 
         def on_frame(self, frame: Frame) -> None:
             seen.append(frame.t)
-            self.tab.client.scene.add_label(self.node("now"), f"t={frame.t}")
+            self.ctx.scene.add_label(self.node("now"), f"t={frame.t}")
 
     _PANELS.append(Probe)
     try:

@@ -55,7 +55,13 @@ def serve(args: argparse.Namespace) -> int:
         raise MepfrnnError(f"--port {args.port} is not a port number (0..65535)")
     if args.checkpoints.exists() and not args.checkpoints.is_dir():
         raise MepfrnnError(f"--checkpoints {args.checkpoints} is not a folder")
+    # The lab's filters take many small per-step ops, where threads only add overhead. A
+    # process-wide setting, so it belongs to the process that serves, not to the Lab object.
+    import torch
+
     from app.server import Lab, LabConfig  # the app pulls in viser: import only when serving
+
+    torch.set_num_threads(1)
 
     config = LabConfig(
         host=args.host, port=args.port, worlds_dir=args.worlds, checkpoints_dir=args.checkpoints
