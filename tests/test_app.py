@@ -525,3 +525,20 @@ def test_checkpoints_trained_on_the_world_are_offered_first(tmp_path: Path) -> N
         "large-good",
         "large-bad",
     ]
+
+
+def test_drawn_estimates_are_the_current_steps(browser: Browser) -> None:
+    """At every shown step the drawn marker of each filter is that step's estimate: its
+    distance to the drawn true pose is the xy error the numbers table reports (a marker one
+    step late fails this), and the PF's marker is its own estimate at that step."""
+    tab = browser.tab
+    for t in (5, 6, 30):
+        tab.controls.time.value = t
+        frame = tab.session.frame()
+        assert frame.t == t
+        truth = np.array(tab.scene._truth_marker.frame.position[:2])
+        assert np.allclose(truth, frame.true_pose[:2], atol=1e-5)
+        for f in frame.filters:
+            drawn = np.array(tab.scene._filters[f.slot].marker.frame.position[:2])
+            assert np.allclose(drawn, tab.session.tracks[f.slot].estimates[t - 1][:2], atol=1e-5)
+            assert abs(float(np.linalg.norm(drawn - truth)) - f.error) < 1e-4, (f.slot, t)

@@ -204,3 +204,25 @@ def test_shipped_worlds_match_the_design(shipped_worlds: dict[str, World]) -> No
     # "beacons in the walls": every labyrinth beacon lies in an obstacle cell
     for x, y in lab.beacons:
         assert lab.blocked[min(int(y), lab.height - 1), min(int(x), lab.width - 1)]
+
+
+# --- the CSV import on files the test writes (runs on a fresh clone too) -------------------
+
+
+def test_csv_import_on_a_written_grid_keeps_top_row_on_top(tmp_path: Path) -> None:
+    """An asymmetric 4x3 grid written here: a flipped or transposed import fails."""
+    rows = [
+        [2, 0, 0, 1],  # top row: a beacon cell top-left, a wall top-right
+        [0, 0, 0, 0],
+        [0, 1, 0, 0],  # bottom row: one wall
+    ]
+    path = tmp_path / "tiny.csv"
+    path.write_text("\n".join(",".join(map(str, row)) for row in rows) + "\n")
+    world = import_reference_csv(path, "mepfrnn")
+    assert (world.width, world.height) == (4, 3)
+    assert world.blocked[2, 0] and world.blocked[2, 3]  # y index 2 = the top row
+    assert world.blocked[0, 1] and not world.blocked[0, 0]  # y index 0 = the bottom row
+    assert int(world.blocked.sum()) == 3
+    assert world.beacons == [(0.5, 2.5)]  # the beacon cell's centre, at the top
+    corners = Counter(map(tuple, import_reference_csv(path, "pfrnn").beacons))
+    assert corners == Counter({(0.0, 2.0): 1, (1.0, 2.0): 1, (0.0, 3.0): 1, (1.0, 3.0): 1})
