@@ -10,7 +10,6 @@ the server polls :meth:`JobManager.poll` and tells every tab what changed.
 from __future__ import annotations
 
 import itertools
-import json
 import math
 import os
 import signal
@@ -25,6 +24,7 @@ from pathlib import Path
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from mepfrnn.errors import MepfrnnError, describe_validation_error
+from mepfrnn.train import EpochMetrics
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -62,23 +62,6 @@ class TrainRequest(BaseModel):
             return cls.model_validate(values)
         except ValidationError as error:
             raise MepfrnnError(describe_validation_error(error, "training request")) from None
-
-
-@dataclass(frozen=True)
-class EpochMetrics:
-    epoch: int
-    train_loss: float
-    val_mse_c: float
-    val_fse: float
-    seconds: float
-
-
-def _number(value: object) -> float:
-    try:
-        number = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        return math.nan
-    return number
 
 
 @dataclass
@@ -124,7 +107,11 @@ class TrainingJob:
 
     @property
     def best_val_mse(self) -> float | None:
-        values = [m.val_mse_c for m in self.metrics if math.isfinite(m.val_mse_c)]
+        values = [
+            m.val_mse_c
+            for m in self.metrics
+            if m.val_mse_c is not None and math.isfinite(m.val_mse_c)
+        ]
         return min(values) if values else None
 
     @property
@@ -146,22 +133,10 @@ class TrainingJob:
         self._metrics_offset += end + 1
         added = False
         for line in chunk[:end].splitlines():
-            try:
-                row = json.loads(line)
-            except (json.JSONDecodeError, UnicodeDecodeError):
+            try:  # the trainer's own model of a line: one reader for the CLI, docs and lab
+                self.metrics.append(EpochMetrics.model_validate_json(line))
+            except ValidationError:
                 continue
-            if not isinstance(row, dict):
-                continue
-            epoch = _number(row.get("epoch"))
-            self.metrics.append(
-                EpochMetrics(
-                    epoch=int(epoch) if math.isfinite(epoch) else len(self.metrics) + 1,
-                    train_loss=_number(row.get("train_loss")),
-                    val_mse_c=_number(row.get("val_mse_c")),
-                    val_fse=_number(row.get("val_fse")),
-                    seconds=_number(row.get("seconds")),
-                )
-            )
             added = True
         return added
 

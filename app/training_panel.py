@@ -214,10 +214,14 @@ class TrainingPanel:
         self.progress.color = "red" if job.state is JobState.FAILED else None
         self.cancel.disabled = job.state is not JobState.RUNNING
         m = job.metrics
+
+        def column(values: list[float | None]) -> np.ndarray:
+            return np.array([np.nan if v is None else v for v in values], dtype=np.float64)
+
         self.plot.update(
-            np.array([r.epoch for r in m], dtype=np.float64),
-            np.array([r.train_loss for r in m], dtype=np.float64),
-            np.array([r.val_mse_c for r in m], dtype=np.float64),
+            column([r.epoch for r in m]),
+            column([r.train_loss for r in m]),
+            column([r.val_mse_c for r in m]),
             job.label,
         )
 
