@@ -10,8 +10,9 @@ Modules, one job each: ``server`` (the viser server and shared state), ``tab`` (
 tab wired up), ``session`` (a tab's state, no viser), ``history`` (recorded filter runs),
 ``scene`` and ``geometry`` (drawing), ``controls`` (Lab GUI), ``plots`` (uPlot charts),
 ``training`` and ``training_panel`` (background jobs and their GUI), ``playback`` (the clock),
-``catalog`` (world files and checkpoints), ``panels`` (the hook for extra panels) and
-``headless`` (a browser-less client for tests and benchmarks).
+``catalog`` (world files and checkpoints), ``config`` (the server's options) and ``panels``
+(the hook for extra panels, and the narrow context they get). The browser-less client for tests
+and benchmarks is ``tests/lab_client.py``, outside the package.
 """
 
 from app.server import Lab, LabConfig

@@ -16,8 +16,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # the browser-less client lives with the tests
 
-from app.headless import wait_for  # noqa: E402
+from lab_client import wait_for  # noqa: E402
 from app.server import Lab, LabConfig  # noqa: E402
 
 ARGS = [

@@ -1,4 +1,7 @@
-"""Shared fixtures: the shipped worlds and the reference CSV folder (skipped when absent)."""
+"""Shared fixtures and test models: the shipped worlds, the reference CSV folder (skipped when
+absent), and two tiny neural models (a world-independent and a world-specific one) that make
+training and checkpoint tests take milliseconds. Test modules import the models with
+``from conftest import ...``; subprocesses load this file to register them."""
 
 from __future__ import annotations
 
@@ -6,7 +9,13 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
+from torch import nn
 
+import mepfrnn.models as models
+from mepfrnn.geometry import wrap_angle
+from mepfrnn.models.base import ModelConfig, NeuralModel, StepOutput
+from mepfrnn.simulate import SimConfig
 from mepfrnn.world import World, get_world, world_paths
 
 # The fused step's compile costs seconds per new shape; the suite runs the same code eagerly and
@@ -36,3 +45,97 @@ def reference_dir() -> Path:
     if not REFERENCE_DIR.is_dir():
         pytest.skip(f"reference maps not found at {REFERENCE_DIR}")
     return REFERENCE_DIR
+
+
+# --- tiny models --------------------------------------------------------------------------
+
+
+class TinyModel(NeuralModel):
+    """A GRU with K noisy 'particles' (world-independent), small enough for millisecond tests."""
+
+    kind = "tiny"
+    loss_name = "wmse"
+    world_specific = False
+
+    class Config(ModelConfig):
+        hidden: int = 8
+        particles: int = 2
+        noise: float = 0.05
+
+    def __init__(self, config: Config, world: World, sim: SimConfig) -> None:
+        super().__init__(config, world, sim)
+        self.cell = nn.GRUCell(3 + sim.num_beacons, config.hidden)
+        self.head = nn.Linear(config.hidden, 4)
+        self.scale = torch.tensor([world.width / 2, world.height / 2])
+
+    @property
+    def num_particles(self) -> int:
+        return self.config.particles
+
+    def _noise(self, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+        noise = torch.randn(shape, generator=self.generator, device=like.device)
+        return self.config.noise * noise
+
+    def initial_state(self, batch_size: int) -> torch.Tensor:
+        shape = (batch_size, self.config.particles, self.config.hidden)
+        return self._noise(shape, self.input_mean)
+
+    def step(self, state, motion, measurement):
+        batch, k = state.shape[:2]
+        x = self.normalize(motion, measurement)[:, None].expand(batch, k, -1)
+        h = self.cell(x.reshape(batch * k, -1), state.reshape(batch * k, -1)).view(batch, k, -1)
+        h = h + self._noise(tuple(h.shape), h)
+        out = self.head(h)
+        xy = (torch.tanh(out[..., :2]) + 1) * self.scale.to(h.device)
+        particles = torch.cat([xy, torch.atan2(out[..., 2:3], out[..., 3:4])], -1)
+        weights = torch.full((batch, k), 1.0 / k, device=h.device)
+        heading = torch.atan2(
+            torch.sin(particles[..., 2]).mean(1), torch.cos(particles[..., 2]).mean(1)
+        )
+        estimate = torch.cat([particles[..., :2].mean(1), wrap_angle(heading)[:, None]], -1)
+        return h, StepOutput(estimate=estimate, particles=particles, weights=weights)
+
+
+class TinyMapModel(TinyModel):
+    """The same, with a layer whose size depends on the world's map (world-specific)."""
+
+    kind = "tinymap"
+    world_specific = True
+
+    def __init__(self, config: TinyModel.Config, world: World, sim: SimConfig) -> None:
+        super().__init__(config, world, sim)
+        self.map_bias = nn.Linear(world.width * world.height, config.hidden)
+
+
+TINY_CLASSES = {"tiny": TinyModel, "tinymap": TinyMapModel}
+
+
+def register_tiny() -> dict:
+    """Add the tiny kinds to ``mepfrnn.models.MODEL_CLASSES`` (for subprocesses)."""
+    registry = dict(models.MODEL_CLASSES)
+    registry.update(TINY_CLASSES)
+    models.MODEL_CLASSES = registry
+    return registry
+
+
+def tiny_world(name: str = "tiny6", shift: float = 0.0) -> World:
+    beacons = [(0.5 + shift, 0.5), (5.5, 0.5), (0.5, 5.5), (5.5, 5.5), (3.0, 3.0), (1.5, 4.0)]
+    return World(
+        name=name,
+        width=6,
+        height=6,
+        grid=None,
+        rects=[{"x": 2, "y": 2, "w": 1, "h": 1}],
+        beacons=beacons,
+    )
+
+
+SIM = SimConfig(steps=12)
+
+
+@pytest.fixture
+def tiny_kinds(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The tiny kinds registered for one test."""
+    registry = dict(models.MODEL_CLASSES)
+    registry.update(TINY_CLASSES)
+    monkeypatch.setattr(models, "MODEL_CLASSES", registry, raising=False)

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lab_client import HeadlessClient, untrained_checkpoint, wait_for
 from viser import GuiEvent, UploadedFile
 from viser._scene_handles import SceneClickEvent
 
 from app.controls import BACK, FORWARD, NO_CHECKPOINT
-from app.headless import HeadlessClient, untrained_checkpoint, wait_for
 from app.panels import _PANELS, Panel
 from app.server import Lab, LabConfig
 from app.session import Frame

@@ -11,11 +11,11 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 import torch
+from lab_client import wait_for
 from test_app import Browser, last_notice, names, node, open_tab
 
 from app.controls import FORWARD
 from app.failures_panel import FailuresPanel, SearchState
-from app.headless import wait_for
 from app.server import Lab, LabConfig
 from app.symmetry_panel import GHOST_STYLE, SymmetryPanel, mode_colors
 from mepfrnn.filters import registry

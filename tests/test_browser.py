@@ -18,9 +18,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from lab_client import wait_for
 from PIL import Image
 
-from app.headless import wait_for
 from app.server import Lab, LabConfig
 
 pytestmark = pytest.mark.browser

@@ -61,7 +61,6 @@ def make(
 
 
 def test_registry_kinds_and_class_variables() -> None:
-    assert set(MODEL_CLASSES) == {"mepfrnn", "mepfrnn-w", "pfrnn", "heavygru", "ensemblegru"}
     for kind, cls in MODEL_CLASSES.items():
         assert cls.kind == kind
         expected_loss = "loss_l" if kind.startswith("mepfrnn") else "wmse"

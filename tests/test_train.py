@@ -1,13 +1,11 @@
 """Training: metrics log, best checkpoint, resume, budgets, signals, kills, the CLI and recipes.
 
-Uses the tiny models of tests/test_checkpoint.py (imported by path, so this works however
-pytest imports test modules) on a 6x6 world with 12-step trajectories: every run takes
+Uses the tiny models of tests/conftest.py on a 6x6 world with 12-step trajectories: every run takes
 milliseconds. The real models, when registered, get one quick run each on world10.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -17,6 +15,7 @@ import threading
 import time
 from pathlib import Path
 
+import conftest as tiny
 import pytest
 import torch
 
@@ -30,18 +29,7 @@ from mepfrnn.train import LAST_NAME, METRICS_NAME, TrainConfig, has_run, read_ru
 from mepfrnn.world import get_world
 
 ROOT = Path(__file__).resolve().parent.parent
-TINY_PATH = Path(__file__).with_name("test_checkpoint.py")
-
-
-def _load_tiny():
-    spec = importlib.util.spec_from_file_location("_mepfrnn_tiny_models", TINY_PATH)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-tiny = _load_tiny()
+TINY_PATH = Path(__file__).with_name("conftest.py")  # loaded by the training subprocesses
 METRIC_FIELDS = {"epoch", "train_loss", "val_mse_c", "val_fse", "seconds", "best"}
 # The subprocess: register the tiny models, then exactly what `python -m mepfrnn` runs.
 WRAPPER = (
@@ -49,13 +37,6 @@ WRAPPER = (
     "m = u.module_from_spec(s); s.loader.exec_module(m); m.register_tiny(); "
     "from mepfrnn.cli import main; sys.exit(main(sys.argv[2:]))"
 )
-
-
-@pytest.fixture
-def tiny_kinds(monkeypatch: pytest.MonkeyPatch) -> None:
-    registry = dict(models.MODEL_CLASSES)
-    registry.update(tiny.TINY_CLASSES)
-    monkeypatch.setattr(models, "MODEL_CLASSES", registry, raising=False)
 
 
 def config(tmp_path: Path, **overrides) -> TrainConfig:
