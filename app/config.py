@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import WORLDS_DIR
 
 DEFAULT_WORLD = "world10"

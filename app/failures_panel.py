@@ -32,8 +32,8 @@ from app.session import parse_seed
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.failures import Failure, FailureSearch, failure_trajectory, find_failures
 from mepfrnn.kinds import title
-from mepfrnn.simulate import SimConfig
 from mepfrnn.specs import build_filter
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 log = logging.getLogger(__name__)

@@ -16,7 +16,8 @@ from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters.base import Color, Filter
 from mepfrnn.kinds import title
 from mepfrnn.metrics import mse_c, squared_xy_error
-from mepfrnn.simulate import SimConfig, Trajectories, simulate
+from mepfrnn.simulate import Trajectories, simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 

@@ -24,8 +24,8 @@ from app.history import FilterTrack, Trajectory
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters.base import Color
 from mepfrnn.kinds import title
-from mepfrnn.simulate import SimConfig
 from mepfrnn.specs import build_filter
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 log = logging.getLogger(__name__)

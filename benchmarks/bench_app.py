@@ -34,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))  # the browser-less client lives with the tests
 
 from lab_client import HeadlessClient, untrained_checkpoint, wait_for  # noqa: E402
+
 from app.history import FilterTrack  # noqa: E402
 from app.server import Lab, LabConfig  # noqa: E402
 from mepfrnn.checkpoint import find_checkpoints  # noqa: E402

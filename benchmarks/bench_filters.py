@@ -21,7 +21,8 @@ import torch
 from mepfrnn.filters.base import Filter
 from mepfrnn.filters.mkf import MultiparticleKalmanFilter
 from mepfrnn.filters.pf import ParticleFilter
-from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.simulate import simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, get_world
 
 #: (filter, particles, trajectories, target ms per step or None)

@@ -25,7 +25,8 @@ import torch
 from mepfrnn.metrics import LOSSES
 from mepfrnn.models import MODEL_CLASSES, NeuralModel, build_model
 from mepfrnn.models.particle import ParticleGRU
-from mepfrnn.simulate import SimConfig, Trajectories, simulate
+from mepfrnn.simulate import Trajectories, simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import get_world
 
 IMPLEMENTATIONS = {"plain": (False, "float32"), "fused": (True, "float32")}

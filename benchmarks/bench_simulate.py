@@ -11,7 +11,8 @@ import time
 
 import torch
 
-from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.simulate import simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import get_world
 
 TARGET_SECONDS = 5.0

@@ -12,8 +12,9 @@ from __future__ import annotations
 import argparse
 
 from mepfrnn.metrics import mse_c
-from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.simulate import simulate
 from mepfrnn.specs import build_filter
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import get_world
 
 

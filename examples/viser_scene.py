@@ -13,8 +13,9 @@ import time
 import numpy as np
 import viser
 
-from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.simulate import simulate
 from mepfrnn.specs import build_filter
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import get_world
 
 

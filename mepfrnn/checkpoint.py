@@ -32,7 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from mepfrnn.atomic import atomic_write
 from mepfrnn.errors import MepfrnnError, describe_validation_error
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, world_from_json
 
 if TYPE_CHECKING:

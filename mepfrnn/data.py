@@ -14,7 +14,8 @@ from pydantic import BaseModel, Field, ValidationError
 
 from mepfrnn.atomic import atomic_write
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.simulate import SimConfig, Trajectories, simulate
+from mepfrnn.simulate import Trajectories, simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, world_from_json
 
 SPLIT_SEEDS = {"train": 1, "val": 2, "test": 3}

@@ -28,8 +28,9 @@ from pydantic import BaseModel, Field
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters import Filter
 from mepfrnn.metrics import fse, mse_c
-from mepfrnn.simulate import SimConfig, Trajectories
+from mepfrnn.simulate import Trajectories
 from mepfrnn.specs import build_filter
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 #: Most particles (trajectories x particles per trajectory) filtered at once.

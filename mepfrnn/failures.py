@@ -37,7 +37,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from mepfrnn.atomic import atomic_write_text
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.filters.base import Filter, FilterOutput
-from mepfrnn.simulate import SimConfig, Trajectories, simulate
+from mepfrnn.simulate import Trajectories, simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.symmetry import (
     Symmetry,
     SymmetryKind,

@@ -50,8 +50,9 @@ from mepfrnn.evaluate import (
 )
 from mepfrnn.filters import Filter
 from mepfrnn.kinds import display_name, title
-from mepfrnn.simulate import SimConfig, Trajectories
+from mepfrnn.simulate import Trajectories
 from mepfrnn.specs import build_filter
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 #: Neural filters of Table 1, in row order (shipped as ``checkpoints/<world>/<kind>/``).

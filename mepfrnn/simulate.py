@@ -1,4 +1,5 @@
-"""The paper's trajectory simulator, vectorised over trajectories.
+"""The paper's trajectory simulator, vectorised over trajectories: it draws from the one
+state-space model of :mod:`mepfrnn.ssm` (which the PF and MKF weight with too).
 
 Each step the heading is perturbed by 2*pi*U[-0.01, 0.01], the object moves with speed
 u + U[-0.02, 0.02] along it, and when the new position would be blocked (obstacle or outside the
@@ -16,25 +17,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
 
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.geometry import TWO_PI, WorldTensors, wrap_angle
+from mepfrnn.geometry import TWO_PI, wrap_angle
+from mepfrnn.ssm import LocalizationModel, SimConfig
 from mepfrnn.world import World
-
-
-class SimConfig(BaseModel):
-    """Every constant of the simulation (the paper's values as defaults)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    steps: int = Field(100, gt=0, description="N, steps per trajectory")
-    speed: float = Field(0.2, ge=0.0, description="u, nominal speed per step")
-    speed_noise: float = Field(0.02, ge=0.0, description="engine noise half-width")
-    heading_noise: float = Field(0.01, ge=0.0, description="heading noise, in turns (x 2 pi)")
-    num_beacons: int = Field(5, gt=0, description="k, nearest beacons measured")
-    measurement_noise: float = Field(0.1, ge=0.0, description="range noise half-width")
-    max_retries: int = Field(100, gt=0, description="fresh headings tried after a collision")
 
 
 @dataclass
@@ -101,6 +88,7 @@ def simulate(
     if num_trajectories <= 0:
         raise MepfrnnError(f"number of trajectories must be positive, got {num_trajectories}")
     tensors = world.tensors(device)
+    model = LocalizationModel(tensors, config)
     generator = torch.Generator(device=device).manual_seed(seed)
     batch, steps, k = num_trajectories, config.steps, config.num_beacons
 
@@ -126,61 +114,20 @@ def simulate(
     # 650 MB for 10000 x 100 on world27).
     distances = torch.empty(batch, steps, k, device=device)
     for t in range(steps):
-        xy, new_heading, hit = _step(tensors, xy, heading, config, generator)
+        xy, new_heading, hit = model.transition(xy, heading, generator)
         motions[:, t, :2] = xy - states[:, t - 1, :2] if t else xy - starts[:, :2]
         motions[:, t, 2] = wrap_angle(new_heading - heading)
         heading = new_heading
         states[:, t, :2] = xy
         states[:, t, 2] = heading
         collided[:, t] = hit
-        distances[:, t] = tensors.beacon_distances(xy, k)
+        distances[:, t] = model.ranges(xy)
         if progress is not None:
             progress(t + 1, steps)
 
-    noise = torch.rand(distances.shape, generator=generator, device=device) * 2 - 1
-    measurements = distances + noise * config.measurement_noise
+    measurements = model.observe(distances, generator)
     states[..., 2] = wrap_angle(states[..., 2])
     return Trajectories(starts, states, motions, measurements, collided)
 
 
-def _step(
-    tensors: WorldTensors,
-    xy: torch.Tensor,
-    heading: torch.Tensor,
-    config: SimConfig,
-    generator: torch.Generator,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One step for every trajectory; returns new positions, headings and the collision mask."""
-    batch = xy.shape[0]
-    device = xy.device
-    uniform = torch.rand(batch, 2, generator=generator, device=device) * 2 - 1
-    heading = heading + TWO_PI * config.heading_noise * uniform[:, 0]
-    speed = config.speed + config.speed_noise * uniform[:, 1]
-    proposal = xy + speed[:, None] * torch.stack([torch.cos(heading), torch.sin(heading)], 1)
-    blocked = ~tensors.is_free(proposal)
-    hit = blocked.clone()
-    for _ in range(config.max_retries):
-        index = blocked.nonzero().squeeze(1)
-        if index.numel() == 0:
-            break
-        fresh = torch.rand(index.numel(), generator=generator, device=device) * TWO_PI
-        heading[index] = fresh
-        step = speed[index, None] * torch.stack([torch.cos(fresh), torch.sin(fresh)], 1)
-        proposal[index] = xy[index] + step
-        blocked[index] = ~tensors.is_free(proposal[index])
-    # No free heading found: stay in place this step (see module docstring).
-    proposal = torch.where(blocked[:, None], xy, proposal)
-    return proposal, heading, hit
-
-
-def max_heading_step(config: SimConfig) -> float:
-    """Largest heading change of a collision-free step."""
-    return TWO_PI * config.heading_noise
-
-
-def speed_bounds(config: SimConfig) -> tuple[float, float]:
-    """Smallest and largest step length of a collision-free step."""
-    return max(config.speed - config.speed_noise, 0.0), config.speed + config.speed_noise
-
-
-__all__ = ["SimConfig", "Trajectories", "simulate", "max_heading_step", "speed_bounds"]
+__all__ = ["Trajectories", "simulate"]

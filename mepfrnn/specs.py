@@ -17,7 +17,7 @@ from mepfrnn.checkpoint import load_filter
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters.base import Filter
 from mepfrnn.filters.registry import build_classical, filter_kinds
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 

@@ -49,7 +49,8 @@ from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.metrics import LOSSES, fse, mse_c
 from mepfrnn.models.base import NeuralModel, Precision
 from mepfrnn.progress import Progress
-from mepfrnn.simulate import SimConfig, Trajectories
+from mepfrnn.simulate import Trajectories
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, world_from_json
 
 METRICS_NAME = "metrics.jsonl"

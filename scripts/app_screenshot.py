@@ -19,6 +19,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))  # the browser-less client lives with the tests
 
 from lab_client import wait_for  # noqa: E402
+
 from app.server import Lab, LabConfig  # noqa: E402
 
 ARGS = [

@@ -15,7 +15,7 @@ from torch import nn
 import mepfrnn.models as models
 from mepfrnn.geometry import wrap_angle
 from mepfrnn.models.base import ModelConfig, NeuralModel, StepOutput
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, get_world, world_paths
 
 # The fused step's compile costs seconds per new shape; the suite runs the same code eagerly and

@@ -20,7 +20,7 @@ import viser
 import websockets
 from viser import _messages
 
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 

@@ -27,7 +27,8 @@ from mepfrnn.evaluate import (
     time_per_step,
 )
 from mepfrnn.filters.base import Filter
-from mepfrnn.simulate import SimConfig, Trajectories, simulate
+from mepfrnn.simulate import Trajectories, simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, get_world
 
 

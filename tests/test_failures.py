@@ -18,7 +18,8 @@ from mepfrnn.failures import (
     save_search,
 )
 from mepfrnn.filters.base import Filter
-from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.simulate import simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.symmetry import Symmetry, world_symmetries
 from mepfrnn.world import World, get_world
 

@@ -12,7 +12,8 @@ from mepfrnn.metrics import LOSSES
 from mepfrnn.models import build_model
 from mepfrnn.models.fused import compile_enabled, counter_normal, counter_uniform
 from mepfrnn.models.particle import ParticleGRU
-from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.simulate import simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, get_world
 
 SIM = SimConfig(steps=6)

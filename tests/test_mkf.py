@@ -10,8 +10,9 @@ import torch
 
 from mepfrnn.filters.mkf import MKFConfig, MultiparticleKalmanFilter
 from mepfrnn.metrics import fse
-from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.simulate import simulate
 from mepfrnn.specs import build_filter
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, get_world
 
 SIM = SimConfig()

@@ -12,7 +12,8 @@ from mepfrnn.errors import MepfrnnError
 from mepfrnn.metrics import LOSSES
 from mepfrnn.models import MODEL_CLASSES, NeuralFilter, NeuralModel, build_model
 from mepfrnn.models.gru import EnsembleGRU, count_parameters
-from mepfrnn.simulate import SimConfig, Trajectories, simulate
+from mepfrnn.simulate import Trajectories, simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, get_world
 
 SHIPPED = ["world10", "world18", "world27", "labyrinth"]

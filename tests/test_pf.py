@@ -14,8 +14,9 @@ from mepfrnn.filters.pf import ParticleFilter, PFConfig
 from mepfrnn.filters.range_table import RangeTable
 from mepfrnn.filters.resampling import ancestors
 from mepfrnn.metrics import fse
-from mepfrnn.simulate import SimConfig, simulate
+from mepfrnn.simulate import simulate
 from mepfrnn.specs import build_filter
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, get_world
 
 SIM = SimConfig()

@@ -12,7 +12,8 @@ import torch
 from mepfrnn.data import load_or_simulate, load_trajectories, save_trajectories, split_path
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.geometry import wrap_angle
-from mepfrnn.simulate import SimConfig, Trajectories, max_heading_step, simulate, speed_bounds
+from mepfrnn.simulate import Trajectories, simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, world_from_json
 
 BATCH = 200
@@ -68,13 +69,13 @@ def test_steps_within_noise_bounds_except_collisions(
 ) -> None:
     run = runs[shipped_world.name]
     length = run.motions[..., :2].norm(dim=-1)
-    low, high = speed_bounds(CONFIG)
+    low, high = CONFIG.speed_bounds()
     assert (low, high) == pytest.approx((0.18, 0.22))
-    assert max_heading_step(CONFIG) == pytest.approx(2 * math.pi * 0.01)
+    assert CONFIG.max_heading_step() == pytest.approx(2 * math.pi * 0.01)
     calm = ~run.collided
     assert bool(calm.any())
     assert bool((length[calm] >= low - EPS).all() and (length[calm] <= high + EPS).all())
-    assert bool((run.motions[..., 2][calm].abs() <= max_heading_step(CONFIG) + EPS).all())
+    assert bool((run.motions[..., 2][calm].abs() <= CONFIG.max_heading_step() + EPS).all())
     # a collision step moves at most a full step (zero when no free heading was found)
     assert bool((length <= high + EPS).all())
 
@@ -83,7 +84,7 @@ def test_collisions_happen_and_turn_the_object(runs: dict[str, Trajectories]) ->
     run = runs["world10"]  # small world: many wall hits
     assert 0.01 < float(run.collided.float().mean()) < 0.5
     turns = run.motions[..., 2][run.collided].abs()
-    assert float(turns.max()) > 10 * max_heading_step(CONFIG)
+    assert float(turns.max()) > 10 * CONFIG.max_heading_step()
 
 
 def test_measurements_within_noise_of_true_sorted_distances(

@@ -24,7 +24,7 @@ from mepfrnn.checkpoint import MANIFEST_NAME, load_checkpoint, read_manifest
 from mepfrnn.cli import main
 from mepfrnn.commands.train import load_recipe, make_config, merge
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.train import LAST_NAME, METRICS_NAME, TrainConfig, has_run, read_run, train
 from mepfrnn.world import get_world
 

@@ -42,7 +42,7 @@ from mepfrnn.evaluate import (
 from mepfrnn.progress import Progress
 from mepfrnn.results import DEFAULT_SWEEP_TEST_SIZE, ResultsConfig
 from mepfrnn.results_doc import DOCS_DIR, generate
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import get_world
 
 RESULTS_DIR = Path("results")

@@ -16,8 +16,8 @@ from pydantic import ValidationError
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.failures import Criteria, FailureSearch, criteria, find_failures, save_search
 from mepfrnn.progress import Progress
-from mepfrnn.simulate import SimConfig
 from mepfrnn.specs import build_filter
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import get_world
 
 

@@ -22,7 +22,8 @@ from mepfrnn.data import DATA_DIR, SPLIT_SEEDS, save_trajectories, split_path
 from mepfrnn.data import load_or_simulate as _load_or_simulate
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.progress import Progress
-from mepfrnn.simulate import SimConfig, Trajectories, simulate
+from mepfrnn.simulate import Trajectories, simulate
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, get_world
 
 SPLIT_DEFAULTS = {"train": 8000, "val": 1000, "test": 10000}

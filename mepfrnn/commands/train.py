@@ -32,7 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from mepfrnn.checkpoint import CHECKPOINTS_DIR, model_class
 from mepfrnn.errors import MepfrnnError, describe_validation_error
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.train import (
     FAST_RECIPE,
     LAST_NAME,

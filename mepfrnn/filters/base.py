@@ -24,7 +24,7 @@ import torch
 
 from mepfrnn import kinds
 from mepfrnn.kinds import Color
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 

@@ -36,7 +36,7 @@ from mepfrnn.filters.beacon_grid import BeaconGrid
 from mepfrnn.filters.particles import ParticleConfig, ParticleFilterBase, motion_heading
 from mepfrnn.filters.registry import register_filter
 from mepfrnn.geometry import wrap_angle_
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import RangeLikelihood, SimConfig
 from mepfrnn.world import World
 
 DEFAULT_PARTICLES = 50
@@ -77,6 +77,7 @@ class MultiparticleKalmanFilter(ParticleFilterBase):
         self.config: MKFConfig = config or MKFConfig()
         super().__init__(world, sim, num_particles, self.config, device)
         self._noise = torch.empty(0)
+        self.likelihood = RangeLikelihood(self.config.measurement_std)  # the EKF's range noise
 
     def covariances(self) -> torch.Tensor | None:
         """Each particle's covariance (B, K, 3, 3), or None before reset."""
@@ -156,7 +157,7 @@ class MultiparticleKalmanFilter(ParticleFilterBase):
     ) -> torch.Tensor:
         """EKF update with the k ranges (see module docstring); returns log N(v; 0, S) without
         its constant -k/2 log(2 pi)."""
-        r2 = self.config.measurement_std**2
+        r2 = self.likelihood.variance
         k = dist.shape[0]
         state = self._state
         x, y = state[0], state[1]

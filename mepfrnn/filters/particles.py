@@ -29,7 +29,7 @@ from mepfrnn.filters.base import Filter
 from mepfrnn.filters.fine_grid import FineGrid
 from mepfrnn.filters.resampling import Method, ancestors, effective_sample_size
 from mepfrnn.geometry import TWO_PI, wrap_angle_
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 #: A step shorter than this has no direction (the simulator's "stuck" step).

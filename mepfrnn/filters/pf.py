@@ -30,7 +30,7 @@ from mepfrnn.filters.particles import ParticleConfig, ParticleFilterBase, motion
 from mepfrnn.filters.range_table import RangeTable
 from mepfrnn.filters.registry import register_filter
 from mepfrnn.geometry import wrap_angle_
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import RangeLikelihood, SimConfig
 from mepfrnn.world import World
 
 DEFAULT_PARTICLES = 200
@@ -39,7 +39,12 @@ DEFAULT_PARTICLES = 200
 class PFConfig(ParticleConfig):
     """PF noise values (standard deviations) and the shared particle options."""
 
-    measurement_std: float = Field(0.3, gt=0.0, description="sigma of the range likelihood")
+    measurement_std: float = Field(
+        0.3,
+        gt=0.0,
+        description="sigma of the Gaussian range likelihood: a choice, wider than the true "
+        "noise's std (0.058 for U[-0.1, 0.1]), which is what works at 200 particles",
+    )
     process_std_xy: float = Field(0.02, ge=0.0, description="position noise per step")
     process_std_heading: float = Field(
         0.0, ge=0.0, description="heading noise per step (0: the motion gives the heading)"
@@ -67,6 +72,7 @@ class ParticleFilter(ParticleFilterBase):
             [c.process_std_xy] * 2 + [c.process_std_heading], device=self.device
         ).view(3, 1, 1)
         self._heading_noise = c.process_std_heading > 0
+        self.likelihood = RangeLikelihood(c.measurement_std)  # the filter's explicit choice
         self._noise = torch.empty(0)
         self._loglik = torch.empty(0)
 
@@ -110,9 +116,8 @@ class ParticleFilter(ParticleFilterBase):
             wrap_angle_(state[2])
 
         cell = self.grid.cell_index_xy(state[:2])
-        loglik = self.grid.squared_error(cell, measurement, out=self._loglik)
-        loglik.mul_(-0.5 / self.config.measurement_std**2)
-        return loglik, cell
+        squared_error = self.grid.squared_error(cell, measurement, out=self._loglik)
+        return self.likelihood.log_weight_(squared_error), cell
 
 
 @register_filter("pf")

@@ -14,7 +14,7 @@ import torch
 
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters.base import Filter
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 FilterFactory = Callable[[World, SimConfig, int | None, torch.device], Filter]

@@ -11,7 +11,7 @@ from mepfrnn.models.base import ModelConfig, NeuralFilter, NeuralModel, StepOutp
 from mepfrnn.models.gru import EnsembleGRU, HeavyGRU
 from mepfrnn.models.mepfrnn import MePFRNN, MePFRNNW
 from mepfrnn.models.pfrnn import PFRNN
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 MODEL_CLASSES: dict[str, type[NeuralModel]] = {

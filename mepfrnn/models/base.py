@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict
 from torch import nn
 
 from mepfrnn.filters.base import Filter, FilterOutput
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 State = Any  # a model's recurrent state: a tensor or a tuple of tensors, batch-first

@@ -25,7 +25,7 @@ from mepfrnn.filters.base import FilterOutput
 from mepfrnn.models.base import ModelConfig, NeuralModel, StepOutput
 from mepfrnn.models.layers import MapInputEncoder, PoseHead, decode_pose, pose_mean
 from mepfrnn.models.pfrnn import PFRNN
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 

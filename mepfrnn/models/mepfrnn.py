@@ -40,7 +40,7 @@ from torch import nn
 
 from mepfrnn.models.fused import Increment
 from mepfrnn.models.particle import ParticleConfig, ParticleGRU
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 

@@ -52,7 +52,7 @@ from mepfrnn.models.fused import (
     stream_function,
 )
 from mepfrnn.models.layers import PoseHead, pose_mean
-from mepfrnn.simulate import SimConfig
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 
