@@ -21,7 +21,6 @@ document can be re-rendered, or one world re-evaluated, without running everythi
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -49,14 +48,15 @@ from mepfrnn.evaluate import (
     evaluate_filter,
 )
 from mepfrnn.filters import Filter
-from mepfrnn.kinds import display_name, title
+from mepfrnn.kinds import NEURAL_KINDS, display_name, title
 from mepfrnn.simulate import Trajectories
 from mepfrnn.specs import build_filter
 from mepfrnn.ssm import SimConfig
+from mepfrnn.train import read_metrics
 from mepfrnn.world import World
 
 #: Neural filters of Table 1, in row order (shipped as ``checkpoints/<world>/<kind>/``).
-TABLE1_MODELS = ("mepfrnn", "mepfrnn-w", "pfrnn", "heavygru", "ensemblegru")
+TABLE1_MODELS = NEURAL_KINDS
 #: Classical filters of Table 1.
 TABLE1_CLASSICAL = ("pf:200", "mkf:50")
 #: Table 2: PF and MKF at the paper's small counts and at 10 000 particles.
@@ -272,18 +272,10 @@ def summarize_checkpoint(path: Path) -> CheckpointSummary:
 
 def _metrics_log(path: Path) -> tuple[int | None, float | None]:
     """(epochs logged, elapsed seconds of the last one) from a metrics.jsonl; None if absent."""
-    try:
-        lines = [line for line in path.read_text().splitlines() if line.strip()]
-    except OSError:
+    if not path.is_file():
         return None, None
-    seconds: float | None = None
-    if lines:
-        try:
-            value = json.loads(lines[-1]).get("seconds")
-            seconds = float(value) if isinstance(value, int | float) else None
-        except (json.JSONDecodeError, AttributeError):
-            seconds = None
-    return len(lines), seconds
+    lines = read_metrics(path)
+    return len(lines), (lines[-1].seconds if lines else None)
 
 
 def _load_average() -> float | None:
