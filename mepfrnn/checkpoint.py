@@ -50,6 +50,8 @@ WeightsDtype = Literal["float32", "float16"]
 class BestMetrics(BaseModel):
     """Validation metrics of the stored weights and the epoch (1-based) that produced them."""
 
+    model_config = ConfigDict(allow_inf_nan=False)  # a NaN best score is a corrupt manifest
+
     val_mse_c: float
     val_fse: float
     epoch: int = Field(ge=0)

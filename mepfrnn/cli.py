@@ -1,13 +1,16 @@
 """The ``mepfrnn`` command: one subcommand module per job in ``mepfrnn.commands``.
 
 Each module in ``COMMANDS`` has ``register(subparsers)`` that adds its parser and sets
-``func(args) -> int``. User errors (:class:`MepfrnnError`) print one line and exit with 2.
+``func(args) -> int``. User errors (:class:`MepfrnnError`) print one line and exit with 2; any
+other exception is an internal error: one line naming it and exit 1 (``MEPFRNN_DEBUG=1`` shows
+the traceback instead).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from mepfrnn.errors import MepfrnnError
@@ -45,6 +48,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mepfrnn: interrupted", file=sys.stderr)
         return 130
+    except Exception as error:  # the last line of defence: never a traceback
+        if os.environ.get("MEPFRNN_DEBUG"):
+            raise
+        text = " ".join(str(error).split()) or "no message"
+        print(
+            f"mepfrnn: internal error: {type(error).__name__}: {text[:300]} "
+            "(rerun with MEPFRNN_DEBUG=1 for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":

@@ -29,15 +29,17 @@ from mepfrnn.geometry import TWO_PI, WorldTensors
 class SimConfig(BaseModel):
     """Every constant of the model (the paper's values as defaults)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    steps: int = Field(100, gt=0, description="N, steps per trajectory")
+    steps: int = Field(100, gt=0, le=100_000, description="N, steps per trajectory")
     speed: float = Field(0.2, ge=0.0, description="u, nominal speed per step")
     speed_noise: float = Field(0.02, ge=0.0, description="engine noise half-width")
     heading_noise: float = Field(0.01, ge=0.0, description="heading noise, in turns (x 2 pi)")
-    num_beacons: int = Field(5, gt=0, description="k, nearest beacons measured")
+    num_beacons: int = Field(5, gt=0, le=1000, description="k, nearest beacons measured")
     measurement_noise: float = Field(0.1, ge=0.0, description="range noise half-width")
-    max_retries: int = Field(100, gt=0, description="fresh headings tried after a collision")
+    max_retries: int = Field(
+        100, gt=0, le=10_000, description="fresh headings tried after a collision"
+    )
 
     def max_heading_step(self) -> float:
         """Largest heading change of a collision-free step."""

@@ -45,6 +45,7 @@ from mepfrnn.checkpoint import (
     save_checkpoint,
 )
 from mepfrnn.data import load_or_simulate
+from mepfrnn.devices import resolve_device
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.metrics import LOSSES, fse, mse_c
 from mepfrnn.models.base import NeuralModel, Precision
@@ -65,7 +66,7 @@ RESUME_FIXED = ("train_size", "val_size", "seed", "model_args", "sim")
 class TrainConfig(BaseModel):
     """Every training setting; the defaults are the paper's recipe."""
 
-    model_config = ConfigDict(extra="forbid", protected_namespaces=())
+    model_config = ConfigDict(extra="forbid", protected_namespaces=(), allow_inf_nan=False)
 
     epochs: int = Field(5000, gt=0, description="total epochs of the run (resume counts on)")
     minutes: float | None = Field(
@@ -86,7 +87,9 @@ class TrainConfig(BaseModel):
         description="training loss (None: the model's own, as the paper: loss_l for mePFRNN, "
         "the unwrapped wmse for the baselines)",
     )
-    seed: int = Field(0, description="model initialisation, shuffling and validation sampling")
+    seed: int = Field(
+        0, ge=0, lt=2**63, description="model initialisation, shuffling and validation sampling"
+    )
     device: str = Field("cpu", description="torch device, e.g. cpu or cuda")
     threads: int | None = Field(None, gt=0, description="torch CPU threads (None: torch default)")
     dtype: WeightsDtype = Field("float32", description="storage dtype of checkpoint parameters")
@@ -203,18 +206,6 @@ class _Stopped(Exception):
 
 
 # --- small pieces ---------------------------------------------------------------------------
-
-
-def resolve_device(name: str) -> torch.device:
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError):
-        raise MepfrnnError(f"unknown torch device '{name}'") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise MepfrnnError(f"device '{name}' is not available (torch sees no CUDA GPU)")
-    if device.type == "mps" and not torch.backends.mps.is_available():
-        raise MepfrnnError(f"device '{name}' is not available")
-    return device
 
 
 def normalization_stats(data: Trajectories) -> tuple[torch.Tensor, torch.Tensor]:

@@ -49,7 +49,8 @@ class World(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.\-]+$")
+    # Starts with a letter or digit: no ".", "..", or hidden names that a path would misread.
+    name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
     width: int = Field(gt=0, le=1000)
     height: int = Field(gt=0, le=1000)
     grid: list[str] | None = None

@@ -191,3 +191,71 @@ def test_bad_options_are_user_errors(
     monkeypatch.chdir(tmp_path)
     assert_user_error(in_process(*args, capsys=capsys), *words)
     assert not (tmp_path / "data").exists()
+
+
+# --- hardening: bounds at parse time, devices, names, the last line of defence -------------
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["simulate", "--world", "world10", "--num", "3", "--seed", str(2**64)], "outside 0.."),
+        (["evaluate", "--world", "world10", "--filter", "pf:10", "--seed", "-1"], "outside 0.."),
+        (["failures", "--world", "world10", "--filter", "pf:10", "--seed", "x"], "not an integer"),
+        (["evaluate", "--world", "world10", "--filter", "pf:10", "--device", "meta"], "cannot run"),
+        (
+            ["train", "--world", "world10", "--model", "mepfrnn", "--device", "meta", "OUT"],
+            "cannot",
+        ),
+        (["train", "--world", "world10", "--model", "mepfrnn", "--lr", "inf", "OUT"], "lr"),
+        (
+            ["train", "--world", "world10", "--model", "mepfrnn", "--seed", str(2**64), "OUT"],
+            "seed",
+        ),
+        (["simulate", "--world", "world10", "--num", "3", "--speed", "inf"], "speed"),
+    ],
+)
+def test_bad_values_are_one_line_and_exit_2(
+    argv: list[str], expected: str, capsys, tmp_path: Path
+) -> None:
+    from mepfrnn.cli import main
+
+    if argv[-1] == "OUT":  # train: a fresh folder, so the value is what gets refused
+        argv = [*argv[:-1], "--out", str(tmp_path / "run"), "--data-dir", str(tmp_path)]
+    try:
+        code = main(argv)
+    except SystemExit as stop:  # argparse refuses a bad type itself, with exit status 2
+        code = int(stop.code or 0)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    last = err.strip().splitlines()[-1]  # argparse puts its usage above the one error line
+    assert last.startswith("mepfrnn") and expected in last and "Traceback" not in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_world_names_cannot_point_outside_their_folder() -> None:
+    from mepfrnn.errors import MepfrnnError
+    from mepfrnn.world import world_from_json
+
+    for name in (".", "..", ".hidden", "a/b"):
+        text = f'{{"name": "{name}", "width": 3, "height": 3, "beacons": [[0.5, 0.5]]}}'
+        with pytest.raises(MepfrnnError, match="name"):
+            world_from_json(text, "test")
+
+
+def test_an_unexpected_failure_is_one_line_exit_1(monkeypatch, capsys) -> None:
+    from mepfrnn import cli
+    from mepfrnn.commands import worlds
+
+    def broken(args) -> int:
+        raise ZeroDivisionError("boom")
+
+    parser = cli.build_parser()
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    parser.set_defaults(func=broken)
+    for action in parser._subparsers._group_actions[0].choices.values():  # every subcommand
+        action.set_defaults(func=broken)
+    assert cli.main(["worlds"]) == 1
+    err = capsys.readouterr().err
+    assert "internal error: ZeroDivisionError: boom" in err and "Traceback" not in err
+    assert worlds  # the real command module is untouched

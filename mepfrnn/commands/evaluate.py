@@ -25,7 +25,9 @@ import torch
 
 from mepfrnn.atomic import atomic_write_text
 from mepfrnn.checkpoint import CHECKPOINTS_DIR
+from mepfrnn.commands.options import seed_value
 from mepfrnn.data import DATA_DIR, load_or_simulate
+from mepfrnn.devices import resolve_device
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.evaluate import (
     DEFAULT_BATCH_SIZE,
@@ -87,7 +89,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=DEFAULT_TIMING_TRAJECTORIES,
         help="trajectories timed one at a time for ms/step (0: no timing)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the filters' randomness")
+    parser.add_argument(
+        "--seed", type=seed_value, default=0, help="seed of the filters' randomness"
+    )
     parser.add_argument("--device", default="cpu", help="torch device (cpu)")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     parser.add_argument("--progress", action="store_true", help="draw bars even when piped")
@@ -121,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     if args.test_size <= 0:
         raise MepfrnnError(f"--test-size must be positive, got {args.test_size}")
     _check_shared_options(args)
-    device = _device(args.device)
+    device = resolve_device(args.device)
     if args.out.exists() and not args.out.is_dir():
         raise MepfrnnError(f"--out {args.out} exists and is not a directory")
 
@@ -201,7 +205,7 @@ def run_all(args: argparse.Namespace) -> int:
         seed=args.seed,
         checkpoints=args.checkpoints,
         data_dir=args.data_dir,
-        device=str(_device(args.device)),
+        device=str(resolve_device(args.device)),
     )
     written = generate(
         [args.world] if args.world else None,
@@ -224,16 +228,6 @@ def _check_shared_options(args: argparse.Namespace) -> None:
         if args.threads <= 0:
             raise MepfrnnError(f"--threads must be positive, got {args.threads}")
         torch.set_num_threads(args.threads)
-
-
-def _device(name: str) -> torch.device:
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise MepfrnnError(f"unknown device '{name}'") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise MepfrnnError("--device cuda asked for but no CUDA device is available")
-    return device
 
 
 def _outputs(

@@ -13,6 +13,8 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from mepfrnn.commands.options import seed_value
+from mepfrnn.devices import resolve_device
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.failures import Criteria, FailureSearch, criteria, find_failures, save_search
 from mepfrnn.progress import Progress
@@ -32,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--filter", default="pf:200", help="filter spec or checkpoint dir (default pf:200)"
     )
     parser.add_argument("-n", "--num", type=int, default=200, help="trajectories (default 200)")
-    parser.add_argument("--seed", type=int, default=0, help="batch seed (default 0)")
+    parser.add_argument("--seed", type=seed_value, default=0, help="batch seed (default 0)")
     parser.add_argument("--steps", type=int, help="steps per trajectory (default: the filter's)")
     fields = Criteria.model_fields
     for option, name, kind in (
@@ -74,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
             sim = SimConfig(steps=args.steps)
         except ValidationError as error:
             raise MepfrnnError(describe_validation_error(error, "--steps")) from None
-    filt = build_filter(args.filter, world, sim, device=args.device)
+    filt = build_filter(args.filter, world, sim, device=resolve_device(args.device))
     began = time.perf_counter()
     total = 2 * args.num if not args.no_verify else args.num
     with Progress(total, f"failures {filt.name}", force=args.progress) as bar:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from mepfrnn.commands.options import seed_value
 from mepfrnn.data import DATA_DIR, SPLIT_SEEDS, save_trajectories, split_path
 from mepfrnn.data import load_or_simulate as _load_or_simulate
 from mepfrnn.errors import MepfrnnError, describe_validation_error
@@ -44,7 +45,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--data-dir", type=Path, default=DATA_DIR, help=f"data directory ({DATA_DIR}/)"
     )
-    parser.add_argument("--seed", type=int, help="seed of a --num batch (default 0)")
+    parser.add_argument("--seed", type=seed_value, help="seed of a --num batch (default 0)")
     parser.add_argument("-o", "--output", type=Path, help="output file of a --num batch")
     parser.add_argument("--force", action="store_true", help="replace an existing --output file")
     parser.add_argument("--progress", action="store_true", help="draw the bar even when piped")
