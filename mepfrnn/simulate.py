@@ -20,6 +20,7 @@ import torch
 
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.geometry import TWO_PI, wrap_angle
+from mepfrnn.memory import check_fits
 from mepfrnn.ssm import LocalizationModel, SimConfig
 from mepfrnn.world import World
 
@@ -87,6 +88,10 @@ def simulate(
     _check_world(world, config)
     if num_trajectories <= 0:
         raise MepfrnnError(f"number of trajectories must be positive, got {num_trajectories}")
+    k, beacons = config.num_beacons, len(world.beacons)
+    # the outputs (states, motions, measurements, distances, collided) and one step's distances
+    per_step = 4.0 * (3 + 3 + 2 * k + 1) + 4.0 * 3 * beacons / config.steps
+    check_fits(per_step * num_trajectories * config.steps, f"{num_trajectories} trajectories")
     tensors = world.tensors(device)
     model = LocalizationModel(tensors, config)
     generator = torch.Generator(device=device).manual_seed(seed)

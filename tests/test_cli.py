@@ -259,3 +259,26 @@ def test_an_unexpected_failure_is_one_line_exit_1(monkeypatch, capsys) -> None:
     err = capsys.readouterr().err
     assert "internal error: ZeroDivisionError: boom" in err and "Traceback" not in err
     assert worlds  # the real command module is untouched
+
+
+def test_huge_counts_are_refused_before_allocating(capsys) -> None:
+    from mepfrnn.cli import main
+
+    for argv, expected in [
+        (["simulate", "--world", "world10", "--num", str(10**20)], "GiB"),
+        (["evaluate", "--world", "world10", "--filter", "mkf:999999999999"], "1..10000000"),
+        (["evaluate", "--world", "world10", "--filter", "pf:99999999999999999999"], "1..1000"),
+    ]:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert expected in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_batch_too_big_to_index_is_refused() -> None:
+    from mepfrnn.errors import MepfrnnError
+    from mepfrnn.specs import build_filter
+    from mepfrnn.world import get_world
+
+    pf = build_filter("pf:1000000", get_world("world10"))
+    with pytest.raises(MepfrnnError, match="particles one batch can index"):
+        pf.reset(3000)

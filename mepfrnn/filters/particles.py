@@ -29,6 +29,7 @@ from mepfrnn.filters.base import Filter
 from mepfrnn.filters.fine_grid import FineGrid
 from mepfrnn.filters.resampling import Method, ancestors, effective_sample_size
 from mepfrnn.geometry import TWO_PI, wrap_angle_
+from mepfrnn.memory import check_fits
 from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
@@ -125,6 +126,13 @@ class ParticleFilterBase(Filter):
         else:
             self.generator.manual_seed(seed)
         k = self._num_particles
+        if batch_size * k >= 2**31:  # the resampling indexes the flattened batch with int32
+            raise MepfrnnError(
+                f"{self.name}: {batch_size} trajectories x {k} particles is more than the "
+                f"{2**31 - 1} particles one batch can index; use fewer trajectories per batch"
+            )
+        # state, its spare, trig and the filter's own rows, float32, plus temporaries
+        check_fits(4.0 * batch_size * k * (3 * self.state_rows + 12), f"{self.name} x {batch_size}")
         self.batch_size = batch_size
         if init_pose is not None:
             init_pose = torch.as_tensor(init_pose, dtype=torch.float32, device=self.device)

@@ -20,6 +20,7 @@ from mepfrnn.world import World
 FilterFactory = Callable[[World, SimConfig, int | None, torch.device], Filter]
 
 FILTER_MODULES = ["mepfrnn.filters.pf", "mepfrnn.filters.mkf"]
+MAX_PARTICLES = 10_000_000  # per trajectory; memory is checked again when a batch is allocated
 _FACTORIES: dict[str, FilterFactory] = {}
 _loaded = False
 
@@ -61,6 +62,6 @@ def build_classical(
             raise MepfrnnError(
                 f"filter '{spec}': particle count '{count}' is not an integer"
             ) from None
-        if particles <= 0:
-            raise MepfrnnError(f"filter '{spec}': particle count must be positive")
+        if not 0 < particles <= MAX_PARTICLES:
+            raise MepfrnnError(f"filter '{spec}': particle count must be in 1..{MAX_PARTICLES}")
     return _FACTORIES[kind](world, sim, particles, device)

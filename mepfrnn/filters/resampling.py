@@ -66,7 +66,9 @@ def multinomial_ancestors(weights: torch.Tensor, generator: torch.Generator) -> 
     e = torch.rand(batch, k + 1, generator=generator, device=device).neg_().log1p_()
     e.cumsum_(-1)
     draws = torch.mul(e[:, :k], torch.div(float(k), e[:, k:]))
-    draws.clamp_(min=_TINY)  # a draw of exactly 0 would pick a leading zero-weight particle
+    # A draw of exactly 0 would pick a leading zero-weight particle; one above K (possible in
+    # float32 when the last Exp(1) is absorbed into a total of millions) would pick none.
+    draws.clamp_(min=_TINY, max=float(k))
     counts = _histogram(_bucket(draws, k, offsets), batch * k)
     # In c's bucket, count the draws <= c by a branch-free binary search over the next
     # 2^m - 1 >= (fullest bucket) entries from the bucket's start: they are sorted, and those
