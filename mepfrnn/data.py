@@ -104,6 +104,8 @@ def load_or_simulate(
     if split not in SPLIT_SEEDS:
         raise MepfrnnError(f"unknown split '{split}' (known: {', '.join(SPLIT_SEEDS)})")
     seed = SPLIT_SEEDS[split]
+    if Path(data_dir).exists() and not Path(data_dir).is_dir():
+        raise MepfrnnError(f"data folder {data_dir} is a file, not a folder")
     path = split_path(data_dir, world, split, size, config)
     if path.is_file():
         try:
@@ -118,5 +120,8 @@ def load_or_simulate(
         except MepfrnnError:
             pass  # a corrupt cache is regenerated below (it is derived data)
     trajectories = simulate(world, size, config, seed=seed, progress=progress)
-    save_trajectories(path, trajectories, world, config, seed)
+    try:
+        save_trajectories(path, trajectories, world, config, seed)
+    except OSError as error:
+        raise MepfrnnError(f"cannot write the data cache {path}: {error.strerror}") from None
     return trajectories

@@ -282,3 +282,16 @@ def test_a_batch_too_big_to_index_is_refused() -> None:
     pf = build_filter("pf:1000000", get_world("world10"))
     with pytest.raises(MepfrnnError, match="particles one batch can index"):
         pf.reset(3000)
+
+
+def test_unbindable_hosts_and_file_data_dirs_are_one_line(tmp_path: Path, capsys) -> None:
+    from mepfrnn.cli import main
+
+    for host, expected in [("999.1.1.1", "not an IP address"), ("nosuchhost", "not an IP")]:
+        assert main(["serve", "--host", host]) == 2
+        assert expected in capsys.readouterr().err
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    argv = ["evaluate", "--world", "world10", "--filter", "pf:10", "--test-size", "4"]
+    assert main([*argv, "--data-dir", str(afile), "--out", str(tmp_path / "out")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err

@@ -9,7 +9,9 @@ valid (start them again with ``mepfrnn train --resume`` to continue).
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import signal
+import socket
 import sys
 import threading
 from pathlib import Path
@@ -50,7 +52,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=serve)
 
 
+def bindable_host(host: str) -> str:
+    """``host`` when this machine can bind it: ``localhost`` or an IP address literal that a
+    socket here binds (no name lookups, which can hang on a closed network); anything else is
+    one line instead of a server that waits forever."""
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        if host == "localhost":
+            return host
+        raise MepfrnnError(
+            f"--host '{host}' is not an IP address (use e.g. 127.0.0.1, ::1 or 0.0.0.0)"
+        ) from None
+    family = socket.AF_INET6 if address.version == 6 else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind((host, 0))
+        except OSError as error:
+            raise MepfrnnError(f"--host {host} cannot be bound here: {error.strerror}") from None
+    return host
+
+
 def serve(args: argparse.Namespace) -> int:
+    bindable_host(args.host)
     if not 0 <= args.port <= 65535:
         raise MepfrnnError(f"--port {args.port} is not a port number (0..65535)")
     if args.checkpoints.exists() and not args.checkpoints.is_dir():
