@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from mepfrnn.metrics import LOSSES
-from mepfrnn.models import build_model
+from mepfrnn.models import build_model, fused
 from mepfrnn.models.fused import compile_enabled, counter_normal, counter_uniform
 from mepfrnn.models.particle import ParticleGRU
 from mepfrnn.simulate import simulate
@@ -22,9 +22,11 @@ PARTICLE_KINDS = ["mepfrnn", "mepfrnn-w", "pfrnn"]
 
 @pytest.fixture(autouse=True)
 def compiled_step(monkeypatch: pytest.MonkeyPatch) -> None:
-    """These tests are about the compiled kernels: compile even where the suite does not."""
+    """These tests are about the compiled kernels: compile even where the suite does not, and
+    at the small batches used here (the library runs batches up to EAGER_BATCH uncompiled)."""
     monkeypatch.setenv("MEPFRNN_COMPILE", "1")
-    assert compile_enabled()
+    monkeypatch.setattr(fused, "EAGER_BATCH", 0)
+    assert compile_enabled() and fused.use_compiled(1)
 
 
 @pytest.fixture(scope="module")
@@ -120,6 +122,14 @@ def test_resampling_picks_the_same_ancestors_as_searchsorted() -> None:
     counted = (cdf.unsqueeze(1) <= target.unsqueeze(2)).sum(-1).clamp_max(29)
     searched = torch.searchsorted(cdf, target.contiguous(), right=True).clamp_max(29)
     assert torch.equal(counted, searched)
+
+
+def test_small_batches_run_uncompiled_by_default(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(fused, "EAGER_BATCH", 8)
+    assert fused.cell_function(8) is fused.cell_step  # the lab's stream: no compile pause
+    assert fused.cell_function(9) is not fused.cell_step
+    monkeypatch.setenv("MEPFRNN_COMPILE", "0")
+    assert fused.cell_function(150) is fused.cell_step
 
 
 def test_counter_noise_is_standard_and_the_same_compiled_or_not() -> None:

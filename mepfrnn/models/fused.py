@@ -218,9 +218,22 @@ def compiled(name: str) -> Callable:
     return _COMPILED[name]
 
 
-def cell_function(fused: bool) -> Callable[..., CellOut]:
-    return compiled("cell_step") if fused and compile_enabled() else cell_step
+# Up to this many trajectories the fused code runs uncompiled: at batch 1 a compiled call's
+# fixed cost (guards, wrapper: about 0.2 ms) eats most of what fusion saves, while the first
+# call of each new graph compiles for 10-20 s, a pause the lab's one-trajectory stream would
+# show its user once per model kind. From about this size up compiling pays.
+EAGER_BATCH = 8
 
 
-def stream_function(fused: bool) -> Callable:
-    return compiled("stream_step") if fused and compile_enabled() else stream_step
+def use_compiled(batch: int) -> bool:
+    return compile_enabled() and batch > EAGER_BATCH
+
+
+def cell_function(batch: int) -> Callable[..., CellOut]:
+    """The fused step for a batch of ``batch`` trajectories (compiled unless small)."""
+    return compiled("cell_step") if use_compiled(batch) else cell_step
+
+
+def stream_function(batch: int) -> Callable:
+    """The fused step and its outputs for the streaming call (compiled unless small)."""
+    return compiled("stream_step") if use_compiled(batch) else stream_step

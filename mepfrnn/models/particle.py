@@ -304,7 +304,8 @@ class ParticleGRU(NeuralModel):
         keys: torch.Tensor,
     ) -> CellOut:
         """Step t through the fused cell; keeps BatchNorm's running statistics in step."""
-        out = cell_function(True)(*self._fused_args(state, inputs, t, params, keys))
+        batch = state.hidden.shape[0]
+        out = cell_function(batch)(*self._fused_args(state, inputs, t, params, keys))
         self._keep_running_stats(out)
         return out
 
@@ -316,7 +317,7 @@ class ParticleGRU(NeuralModel):
             with self.precision_context():
                 keys = self._noise_keys(1)[0]
                 args = self._fused_args(state, inputs, 0, self._cell_params(), keys)
-                out, outputs = stream_function(True)(
+                out, outputs = stream_function(state.hidden.shape[0])(
                     *args, width=self.head.width, height=self.head.height
                 )
             self._keep_running_stats(out)
