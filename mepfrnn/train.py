@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import threading
 import time
 from collections.abc import Callable
@@ -27,6 +28,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
+from filelock import FileLock, Timeout
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from mepfrnn.atomic import atomic_write_text
@@ -55,6 +57,7 @@ from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, world_from_json
 
 METRICS_NAME = "metrics.jsonl"
+LOCK_NAME = ".lock"  # held by the run writing the folder (filelock: released even on a kill)
 LAST_NAME = "last.pt"
 RUN_FILES = (MANIFEST_NAME, WEIGHTS_NAME, LAST_NAME, METRICS_NAME)
 LAST_FORMAT = 1
@@ -556,6 +559,45 @@ def train(
     out_dir = Path(out_dir)
     cls = model_class(kind)
     device = resolve_device(config.device)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise MepfrnnError(f"output {out_dir} exists and is not a directory")
+    created = not out_dir.exists()
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise MepfrnnError(f"cannot create the run folder {out_dir}: {error.strerror}") from None
+    # One writer per run folder: a second `train` into the same --out is refused at once.
+    lock = FileLock(out_dir / LOCK_NAME)
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        raise MepfrnnError(
+            f"{out_dir} is being written by another training run; wait for it or pick another --out"
+        ) from None
+    try:
+        return _train_locked(
+            world, kind, cls, device, config, out_dir, resume, progress, on_epoch, stop, overwrite
+        )
+    finally:
+        lock.release()
+        if created and [p.name for p in out_dir.iterdir()] == [LOCK_NAME]:
+            shutil.rmtree(out_dir, ignore_errors=True)  # refused before writing: leave no trace
+
+
+def _train_locked(
+    world: World,
+    kind: str,
+    cls: type[NeuralModel],
+    device: torch.device,
+    config: TrainConfig,
+    out_dir: Path,
+    resume: bool,
+    progress: bool,
+    on_epoch: Callable[[EpochMetrics], None] | None,
+    stop: threading.Event | None,
+    overwrite: bool,
+) -> TrainResult:
+    """:func:`train` once the run folder is locked."""
     if config.threads:
         torch.set_num_threads(config.threads)
     state = _open_run(out_dir, kind, world, config, resume, overwrite)

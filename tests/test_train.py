@@ -512,3 +512,25 @@ def test_recipe_world_filter_and_cpu_budget_completion(tmp_path: Path, tiny_kind
     capsys.readouterr()
     assert main([*base, "--resume", "--minutes", "5"]) == 0  # another pass: nothing left
     assert "already complete, skipped" in capsys.readouterr().out
+
+
+def test_a_second_writer_of_a_run_folder_is_refused(tmp_path: Path, tiny_kinds) -> None:
+    from filelock import FileLock
+
+    from mepfrnn.train import LOCK_NAME
+
+    out = tmp_path / "run"
+    out.mkdir()
+    with FileLock(out / LOCK_NAME):  # another `train` holds the folder
+        with pytest.raises(MepfrnnError, match="being written by another training run"):
+            train(tiny.tiny_world(), "tiny", config(tmp_path), out, progress=False)
+    assert not has_run(out)  # the refused run wrote nothing
+    result = train(tiny.tiny_world(), "tiny", config(tmp_path), out, progress=False)
+    assert result.epochs == 2  # once free, the folder trains
+
+
+def test_a_refused_run_leaves_no_folder_behind(tmp_path: Path, tiny_kinds) -> None:
+    out = tmp_path / "fresh"
+    with pytest.raises(MepfrnnError):
+        train(tiny.tiny_world(), "tiny", config(tmp_path, model_args={"nope": 1}), out)
+    assert not out.exists()
