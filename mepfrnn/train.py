@@ -532,11 +532,26 @@ def _save_last(
             "stop_reason": reason or ("epochs" if epoch >= config.epochs else None),
             "best": best.model_dump() if best else None,
             "model": model.state_dict(),
-            "optimizer": optimizer.state_dict(),
+            "optimizer": compact_optimizer_state(optimizer.state_dict()),
             "rng": torch.get_rng_state(),
         },
         out_dir / LAST_NAME,
     )
+
+
+def compact_optimizer_state(state: dict[str, Any]) -> dict[str, Any]:
+    """The optimizer's per-parameter moments in bfloat16 (same exponent range as float32, half
+    the bytes): ``last.pt`` of runs in progress is committed, and ``load_state_dict`` casts the
+    moments back to the parameters' float32. Weights and the step counts stay exact."""
+    compact = {}
+    for index, values in state["state"].items():
+        compact[index] = {
+            name: value.to(torch.bfloat16)
+            if isinstance(value, torch.Tensor) and value.is_floating_point() and value.numel() > 1
+            else value
+            for name, value in values.items()
+        }
+    return {**state, "state": compact}
 
 
 def train(
