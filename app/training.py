@@ -23,6 +23,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from app.text import counted
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.train import EpochMetrics
 
@@ -90,7 +91,7 @@ class TrainingJob:
     @property
     def budget(self) -> str:
         r = self.request
-        return f"{r.epochs} epochs" if r.epochs is not None else f"{r.minutes:g} min"
+        return counted(r.epochs, "epoch") if r.epochs is not None else f"{r.minutes:g} min"
 
     @property
     def progress(self) -> float:

@@ -542,3 +542,13 @@ def test_drawn_estimates_are_the_current_steps(browser: Browser) -> None:
             drawn = np.array(tab.scene._filters[f.slot].marker.frame.position[:2])
             assert np.allclose(drawn, tab.session.tracks[f.slot].estimates[t - 1][:2], atol=1e-5)
             assert abs(float(np.linalg.norm(drawn - truth)) - f.error) < 1e-4, (f.slot, t)
+
+
+def test_counts_use_the_right_noun_form() -> None:
+    from app.symmetry_panel import _twin_text
+    from app.text import counted
+
+    assert [counted(n, "epoch") for n in (0, 1, 2)] == ["0 epochs", "1 epoch", "2 epochs"]
+    assert counted(1, "symmetry") == "1 symmetry" and counted(4, "symmetry") == "4 symmetries"
+    text = _twin_text(["identity"], ["exact"], 1)
+    assert "1 twin** of" in text and "(1 symmetry)" in text
