@@ -148,14 +148,17 @@ def test_counter_noise_is_standard_and_the_same_compiled_or_not() -> None:
 
 def test_bfloat16_keeps_float32_state_and_stays_close(world: World) -> None:
     fused, _ = pair("mepfrnn-w", world)
-    data = simulate(world, 4, SIM, seed=3)
+    data = simulate(world, 12, SIM, seed=3)  # above SMALL_BATCH: autocast applies
     with torch.no_grad():
         reference = seeded(fused, 1).eval()(data.motions, data.measurements, keep_particles=True)
+        small = seeded(fused, 1)(data.motions[:2], data.measurements[:2]).estimates
         fused.precision = "bfloat16"
         half = seeded(fused, 1)(data.motions, data.measurements, keep_particles=True)
-        state = fused.initial_state(2)
-        with fused.precision_context():
-            state, _ = fused.step(state, data.motions[:2, 0], data.measurements[:2, 0])
+        # a small batch (the lab's stream) runs float32 matmuls even for a bfloat16 model
+        small_half = seeded(fused, 1)(data.motions[:2], data.measurements[:2]).estimates
+        state = fused.initial_state(12)
+        state, _ = fused.step(state, data.motions[:, 0], data.measurements[:, 0])
+    torch.testing.assert_close(small_half, small)
     assert half.estimates.dtype == half.weights.dtype == torch.float32
     assert state.hidden.dtype == state.log_weights.dtype == torch.float32
     # bfloat16 has 8 mantissa bits: close, not equal, in world units on a 10x10 map

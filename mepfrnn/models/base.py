@@ -24,6 +24,7 @@ from mepfrnn.world import World
 
 State = Any  # a model's recurrent state: a tensor or a tuple of tensors, batch-first
 Precision = Literal["float32", "bfloat16"]
+SMALL_BATCH = 8  # up to this many trajectories: no autocast and no compiled step
 
 
 class ModelConfig(BaseModel):
@@ -62,9 +63,11 @@ class NeuralModel(nn.Module, ABC):
         # "bfloat16": matmuls in bfloat16 (autocast), state, weights and log-weights float32.
         self.precision: Precision = "float32"
 
-    def precision_context(self) -> contextlib.AbstractContextManager:
-        """Autocast to bfloat16 matmuls when ``precision`` asks for it, else nothing."""
-        if self.precision == "bfloat16":
+    def precision_context(self, batch: int | None = None) -> contextlib.AbstractContextManager:
+        """Autocast to bfloat16 matmuls when ``precision`` asks for it, else nothing. A small
+        ``batch`` (at most ``SMALL_BATCH`` trajectories, the lab's stream) runs in float32:
+        there autocast's casts cost more than its matmuls save."""
+        if self.precision == "bfloat16" and (batch is None or batch > SMALL_BATCH):
             return torch.autocast(self.input_mean.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 

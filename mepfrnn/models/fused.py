@@ -30,6 +30,7 @@ from typing import Literal, NamedTuple
 import torch
 import torch.nn.functional as F
 
+from mepfrnn.models.base import SMALL_BATCH
 from mepfrnn.models.layers import decode_pose, pose_mean
 
 Increment = Literal["constant", "linear", "mlp"]
@@ -222,7 +223,7 @@ def compiled(name: str) -> Callable:
 # fixed cost (guards, wrapper: about 0.2 ms) eats most of what fusion saves, while the first
 # call of each new graph compiles for 10-20 s, a pause the lab's one-trajectory stream would
 # show its user once per model kind. From about this size up compiling pays.
-EAGER_BATCH = 8
+EAGER_BATCH = SMALL_BATCH
 
 
 def use_compiled(batch: int) -> bool:

@@ -314,7 +314,7 @@ class ParticleGRU(NeuralModel):
     ) -> tuple[ParticleState, StepOutput]:
         inputs = self.prepare(motion[:, None], measurement[:, None], state.context)
         if self.fused:
-            with self.precision_context():
+            with self.precision_context(state.hidden.shape[0]):
                 keys = self._noise_keys(1)[0]
                 args = self._fused_args(state, inputs, 0, self._cell_params(), keys)
                 out, outputs = stream_function(state.hidden.shape[0])(
@@ -341,7 +341,7 @@ class ParticleGRU(NeuralModel):
     ) -> FilterOutput:
         state = self.initial_state(motions.shape[0])
         raws, log_weights = [], []
-        with self.precision_context():
+        with self.precision_context(motions.shape[0]):
             inputs = self.prepare(motions, measurements, state.context)
             keys = self._noise_keys(motions.shape[1]).unbind(0)
             if self.fused:
