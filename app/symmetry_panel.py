@@ -30,7 +30,7 @@ from app.panels import Panel, register_panel
 from app.plots import _Chart, css
 from app.scene import WALL_HEIGHT, Style
 from app.session import FilterFrame, Frame
-from app.text import counted
+from app.text import counted, noun_for
 from mepfrnn.filters.base import Color
 from mepfrnn.kinds import title
 from mepfrnn.modes import DEFAULT_MAX_MODES, Modes, find_modes, mode_ambiguity
@@ -418,7 +418,8 @@ def _twin_text(names: list[str], kinds: list[str], symmetries: int) -> str:
     local = len(names) - len(exact)
     listed = ", ".join(f"`{n}`" for n in exact) or "none"
     return (
-        f"**{counted(len(names), 'twin')}** of the true pose ({counted(symmetries, 'symmetry')}): "
+        f"**{len(names)}** {noun_for(len(names), 'twin')} of the true pose "
+        f"({counted(symmetries, 'symmetry')}): "
         f"{len(exact)} exact ({listed}), {local} local (fainter, blue)."
     )
 

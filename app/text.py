@@ -5,8 +5,11 @@ from __future__ import annotations
 IRREGULAR = {"symmetry": "symmetries"}
 
 
+def noun_for(n: int, noun: str) -> str:
+    """The noun's form for a count of ``n``: ``twin`` for 1, ``twins`` otherwise."""
+    return noun if n == 1 else IRREGULAR.get(noun, noun + "s")
+
+
 def counted(n: int, noun: str) -> str:
     """``1 epoch``, ``2 epochs``, ``1 symmetry``, ``0 twins``."""
-    if n == 1:
-        return f"{n} {noun}"
-    return f"{n} {IRREGULAR.get(noun, noun + 's')}"
+    return f"{n} {noun_for(n, noun)}"

@@ -551,4 +551,4 @@ def test_counts_use_the_right_noun_form() -> None:
     assert [counted(n, "epoch") for n in (0, 1, 2)] == ["0 epochs", "1 epoch", "2 epochs"]
     assert counted(1, "symmetry") == "1 symmetry" and counted(4, "symmetry") == "4 symmetries"
     text = _twin_text(["identity"], ["exact"], 1)
-    assert "1 twin** of" in text and "(1 symmetry)" in text
+    assert "**1** twin of" in text and "(1 symmetry)" in text
