@@ -424,6 +424,24 @@ def _open_run(
     return None
 
 
+def _load_data(
+    world: World, config: TrainConfig, device: torch.device, stopping: Callable[[], bool]
+) -> tuple[Trajectories, Trajectories]:
+    """The training and validation splits (cached, else simulated) on ``device``; raises
+    ``_Stopped`` when a stop is asked for while simulating."""
+
+    def data_progress(done: int, total: int) -> None:
+        if stopping():
+            raise _Stopped
+
+    data_dir = Path(config.data_dir)
+    splits = [
+        load_or_simulate(world, split, size, config.sim, data_dir, data_progress).to(device)
+        for split, size in (("train", config.train_size), ("val", config.val_size))
+    ]
+    return splits[0], splits[1]
+
+
 def _restore(
     model: NeuralModel, optimizer: torch.optim.Optimizer, state: dict[str, Any], out_dir: Path
 ) -> None:
@@ -631,25 +649,14 @@ def _train_locked(
     def stopping() -> bool:
         return stop is not None and stop.is_set()
 
-    def data_progress(done: int, total: int) -> None:
-        if stopping():
-            raise _Stopped
-
     previous_best = _resume_best(out_dir, kind, state.get("best")) if state else None
     try:
-        data_dir = Path(config.data_dir)
-        train_data = load_or_simulate(
-            world, "train", config.train_size, config.sim, data_dir, data_progress
-        ).to(device)
-        val_data = load_or_simulate(
-            world, "val", config.val_size, config.sim, data_dir, data_progress
-        ).to(device)
+        train_data, val_data = _load_data(world, config, device, stopping)
     except _Stopped:
         return TrainResult(out_dir, epoch, previous_best, "signal", clock.wall0)
 
     clock.start_training()  # the CPU budget counts training, not data loading
-    mean, std = normalization_stats(train_data)
-    model.set_normalization(mean, std)
+    model.set_normalization(*normalization_stats(train_data))
     model.to(device)
     optimizer = make_optimizer(model, config)
     best = previous_best
