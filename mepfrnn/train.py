@@ -411,8 +411,6 @@ def _open_run(
 ) -> dict[str, Any] | None:
     """The run-folder policy: the saved state when resuming; refuse to overwrite a run unless
     asked. Nothing on disk changes here."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise MepfrnnError(f"output {out_dir} exists and is not a directory")
     if resume:
         state = _load_last(out_dir)
         _check_resume(_run_info(state, out_dir), kind, world, config, out_dir)

@@ -295,27 +295,13 @@ class ParticleGRU(NeuralModel):
                 bn.running_var.copy_(out.running_var)
                 bn.num_batches_tracked.add_(1)
 
-    def _run_fused(
-        self,
-        state: ParticleState,
-        inputs: StepInputs,
-        t: int,
-        params: CellParams,
-        keys: torch.Tensor,
-    ) -> CellOut:
-        """Step t through the fused cell; keeps BatchNorm's running statistics in step."""
-        batch = state.hidden.shape[0]
-        out = cell_function(batch)(*self._fused_args(state, inputs, t, params, keys))
-        self._keep_running_stats(out)
-        return out
-
     def step(
         self, state: ParticleState, motion: torch.Tensor, measurement: torch.Tensor
     ) -> tuple[ParticleState, StepOutput]:
         inputs = self.prepare(motion[:, None], measurement[:, None], state.context)
+        keys = self._noise_keys(1)[0]
         if self.fused:
             with self.precision_context(state.hidden.shape[0]):
-                keys = self._noise_keys(1)[0]
                 args = self._fused_args(state, inputs, 0, self._cell_params(), keys)
                 out, outputs = stream_function(state.hidden.shape[0])(
                     *args, width=self.head.width, height=self.head.height
@@ -324,7 +310,6 @@ class ParticleGRU(NeuralModel):
             particles, log_weights, weights, estimate = outputs
             hidden = out.hidden
         else:
-            keys = self._noise_keys(1)[0]
             hidden, log_weights = self._advance_plain(
                 state, inputs, 0, self._hidden_weights(), keys
             )
@@ -345,9 +330,10 @@ class ParticleGRU(NeuralModel):
             inputs = self.prepare(motions, measurements, state.context)
             keys = self._noise_keys(motions.shape[1]).unbind(0)
             if self.fused:
-                params = self._cell_params()
+                params, cell = self._cell_params(), cell_function(motions.shape[0])
                 for t in range(motions.shape[1]):
-                    out = self._run_fused(state, inputs, t, params, keys[t])
+                    out = cell(*self._fused_args(state, inputs, t, params, keys[t]))
+                    self._keep_running_stats(out)
                     state = ParticleState(out.hidden, out.log_weights, state.context)
                     raws.append(out.raw)
                     log_weights.append(out.log_weights)
