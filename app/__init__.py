@@ -2,7 +2,7 @@
 
 Start it with ``mepfrnn serve`` or in-process::
 
-    from app import Lab, LabConfig
+    from mepfrnn.lab import Lab, LabConfig
     lab = Lab(LabConfig(port=8080))
     print(lab.url)
 
@@ -15,6 +15,6 @@ tab wired up), ``session`` (a tab's state, no viser), ``history`` (recorded filt
 and benchmarks is ``tests/lab_client.py``, outside the package.
 """
 
-from app.server import Lab, LabConfig
+from mepfrnn.lab.server import Lab, LabConfig
 
 __all__ = ["Lab", "LabConfig"]

@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from app.filters import particle_range
-from app.panels import PanelContext
-from app.playback import MAX_SPEED, MIN_SPEED
-from app.plots import ErrorPlot, css
-from app.session import MAX_SEED, Frame, parse_seed
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.kinds import title
+from mepfrnn.lab.filters import particle_range
+from mepfrnn.lab.panels import PanelContext
+from mepfrnn.lab.playback import MAX_SPEED, MIN_SPEED
+from mepfrnn.lab.plots import ErrorPlot, css
+from mepfrnn.lab.session import MAX_SEED, Frame, parse_seed
 from mepfrnn.world import World
 
 NO_CHECKPOINT = "(none fits this world: train one)"

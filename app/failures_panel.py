@@ -25,13 +25,13 @@ from enum import Enum
 
 import viser
 
-from app.filters import SlotConfig
-from app.history import Trajectory
-from app.panels import Panel, register_panel
-from app.session import parse_seed
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.failures import Failure, FailureSearch, failure_trajectory, find_failures
 from mepfrnn.kinds import title
+from mepfrnn.lab.filters import SlotConfig
+from mepfrnn.lab.history import Trajectory
+from mepfrnn.lab.panels import Panel, register_panel
+from mepfrnn.lab.session import parse_seed
 from mepfrnn.specs import build_filter
 from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World

@@ -35,15 +35,15 @@ from typing import Any, ClassVar
 
 import viser
 
-from app.catalog import CheckpointCatalog, WorldCatalog
-from app.playback import Player
-from app.scene import SceneView
-from app.session import Frame, Session
-from app.training import JobManager
+from mepfrnn.lab.catalog import CheckpointCatalog, WorldCatalog
+from mepfrnn.lab.playback import Player
+from mepfrnn.lab.scene import SceneView
+from mepfrnn.lab.session import Frame, Session
+from mepfrnn.lab.training import JobManager
 from mepfrnn.world import World
 
 #: Modules that register panels; adding an extension is one line here.
-PANEL_MODULES: list[str] = ["app.symmetry_panel", "app.failures_panel"]
+PANEL_MODULES: list[str] = ["mepfrnn.lab.symmetry_panel", "mepfrnn.lab.failures_panel"]
 
 
 @dataclass(frozen=True)

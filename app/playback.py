@@ -9,8 +9,8 @@ import threading
 import time
 from collections.abc import Callable
 
-from app.session import Session
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.lab.session import Session
 
 log = logging.getLogger(__name__)
 

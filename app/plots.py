@@ -13,7 +13,7 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
-from app.session import Frame
+from mepfrnn.lab.session import Frame
 
 
 def css(color: Sequence[int]) -> str:

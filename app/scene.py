@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import viser
 
-from app.geometry import (
+from mepfrnn.lab.geometry import (
     ARROW_FACES,
     ARROW_VERTICES,
     DIAMOND_FACES,
@@ -32,7 +32,7 @@ from app.geometry import (
     rectangle_outline,
     yaw_wxyz,
 )
-from app.session import FilterFrame, Frame
+from mepfrnn.lab.session import FilterFrame, Frame
 from mepfrnn.world import World
 
 WALL_HEIGHT = 0.35

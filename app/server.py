@@ -14,12 +14,12 @@ import threading
 
 import viser
 
-from app.catalog import CheckpointCatalog, WorldCatalog
-from app.config import LabConfig
-from app.scene import configure_lighting, top_down_pose
-from app.tab import Tab
-from app.training import JobManager, JobState, TrainingJob
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.lab.catalog import CheckpointCatalog, WorldCatalog
+from mepfrnn.lab.config import LabConfig
+from mepfrnn.lab.scene import configure_lighting, top_down_pose
+from mepfrnn.lab.tab import Tab
+from mepfrnn.lab.training import JobManager, JobState, TrainingJob
 
 log = logging.getLogger(__name__)
 

@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from app.catalog import CheckpointCatalog, CheckpointChoice, WorldCatalog
-from app.filters import SlotConfig, default_slots, particle_range
-from app.history import FilterTrack, Trajectory
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters.base import Color
 from mepfrnn.kinds import title
+from mepfrnn.lab.catalog import CheckpointCatalog, CheckpointChoice, WorldCatalog
+from mepfrnn.lab.filters import SlotConfig, default_slots, particle_range
+from mepfrnn.lab.history import FilterTrack, Trajectory
 from mepfrnn.specs import build_filter
 from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World

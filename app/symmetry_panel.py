@@ -24,15 +24,15 @@ import torch
 import viser
 import viser.uplot as uplot
 
-from app.geometry import ARROW_FACES, ARROW_VERTICES, yaw_wxyz
-from app.history import FilterTrack, Trajectory
-from app.panels import Panel, register_panel
-from app.plots import _Chart, css
-from app.scene import WALL_HEIGHT, Style
-from app.session import FilterFrame, Frame
-from app.text import counted, noun_for
 from mepfrnn.filters.base import Color
 from mepfrnn.kinds import title
+from mepfrnn.lab.geometry import ARROW_FACES, ARROW_VERTICES, yaw_wxyz
+from mepfrnn.lab.history import FilterTrack, Trajectory
+from mepfrnn.lab.panels import Panel, register_panel
+from mepfrnn.lab.plots import _Chart, css
+from mepfrnn.lab.scene import WALL_HEIGHT, Style
+from mepfrnn.lab.session import FilterFrame, Frame
+from mepfrnn.lab.text import counted, noun_for
 from mepfrnn.modes import DEFAULT_MAX_MODES, Modes, find_modes, mode_ambiguity
 from mepfrnn.symmetry import Symmetry, twin_poses, world_symmetries
 from mepfrnn.world import World

@@ -13,21 +13,21 @@ from typing import Any, Protocol
 
 import viser
 
-from app.catalog import CheckpointCatalog, WorldCatalog
-from app.config import LabConfig
-from app.controls import LabControls
-from app.panels import Catalogs, Panel, PanelContext, panel_classes
-from app.playback import Player
-from app.scene import CameraFraming, SceneView, frame_camera
-from app.session import Frame, Session, SessionListener
-from app.training import JobManager, TrainingJob
-from app.training_panel import TrainingPanel
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.lab.catalog import CheckpointCatalog, WorldCatalog
+from mepfrnn.lab.config import LabConfig
+from mepfrnn.lab.controls import LabControls
+from mepfrnn.lab.panels import Catalogs, Panel, PanelContext, panel_classes
+from mepfrnn.lab.playback import Player
+from mepfrnn.lab.scene import CameraFraming, SceneView, frame_camera
+from mepfrnn.lab.session import Frame, Session, SessionListener
+from mepfrnn.lab.training import JobManager, TrainingJob
+from mepfrnn.lab.training_panel import TrainingPanel
 from mepfrnn.world import World
 
 
 class LabServices(Protocol):
-    """What a tab needs of the server (:class:`app.server.Lab` provides it)."""
+    """What a tab needs of the server (:class:`mepfrnn.lab.server.Lab` provides it)."""
 
     config: LabConfig
     worlds: WorldCatalog

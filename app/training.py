@@ -23,8 +23,8 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from app.text import counted
 from mepfrnn.errors import MepfrnnError, describe_validation_error
+from mepfrnn.lab.text import counted
 from mepfrnn.train import EpochMetrics
 
 REPO_ROOT = Path(__file__).resolve().parent.parent

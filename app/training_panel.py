@@ -1,6 +1,6 @@
 """The Training tab: start a background training job, watch any job live, cancel it.
 
-Jobs belong to the server (:class:`app.training.JobManager`), so every browser tab lists the
+Jobs belong to the server (:class:`mepfrnn.lab.training.JobManager`), so every browser tab lists the
 same jobs; each tab picks which one its progress bar and loss plot follow.
 """
 
@@ -14,12 +14,12 @@ from collections.abc import Callable
 import numpy as np
 import viser
 
-from app.filters import neural_kinds
-from app.panels import PanelContext
-from app.plots import TrainingPlot
-from app.training import JobState, TrainingJob, TrainRequest
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.kinds import title
+from mepfrnn.lab.filters import neural_kinds
+from mepfrnn.lab.panels import PanelContext
+from mepfrnn.lab.plots import TrainingPlot
+from mepfrnn.lab.training import JobState, TrainingJob, TrainRequest
 from mepfrnn.world import World
 
 NO_JOB = "(no jobs yet)"

@@ -35,9 +35,9 @@ sys.path.insert(0, str(ROOT / "tests"))  # the browser-less client lives with th
 
 from lab_client import HeadlessClient, untrained_checkpoint, wait_for  # noqa: E402
 
-from app.history import FilterTrack  # noqa: E402
-from app.server import Lab, LabConfig  # noqa: E402
 from mepfrnn.checkpoint import find_checkpoints  # noqa: E402
+from mepfrnn.lab.history import FilterTrack  # noqa: E402
+from mepfrnn.lab.server import Lab, LabConfig  # noqa: E402
 from mepfrnn.world import get_world  # noqa: E402
 
 NEURAL = ("mepfrnn", "pfrnn", "heavygru", "ensemblegru")

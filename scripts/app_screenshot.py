@@ -20,7 +20,7 @@ sys.path.insert(0, str(ROOT / "tests"))  # the browser-less client lives with th
 
 from lab_client import wait_for  # noqa: E402
 
-from app.server import Lab, LabConfig  # noqa: E402
+from mepfrnn.lab.server import Lab, LabConfig  # noqa: E402
 
 ARGS = [
     "--headless",

@@ -20,12 +20,12 @@ from lab_client import HeadlessClient, untrained_checkpoint, wait_for
 from viser import GuiEvent, UploadedFile
 from viser._scene_handles import SceneClickEvent
 
-from app.controls import BACK, FORWARD, NO_CHECKPOINT
-from app.panels import _PANELS, Panel
-from app.server import Lab, LabConfig
-from app.session import Frame
-from app.tab import Tab
-from app.training import JobState
+from mepfrnn.lab.controls import BACK, FORWARD, NO_CHECKPOINT
+from mepfrnn.lab.panels import _PANELS, Panel
+from mepfrnn.lab.server import Lab, LabConfig
+from mepfrnn.lab.session import Frame
+from mepfrnn.lab.tab import Tab
+from mepfrnn.lab.training import JobState
 from mepfrnn.world import WORLDS_DIR, get_world
 
 REPO = Path(__file__).resolve().parents[1]
@@ -435,7 +435,7 @@ def test_a_running_job_can_be_cancelled(lab: Lab, browser: Browser) -> None:
 
 
 def test_failed_job_reports_its_last_stderr_line(lab: Lab) -> None:
-    from app.training import TrainRequest
+    from mepfrnn.lab.training import TrainRequest
 
     request = TrainRequest.parse(
         world="world10", model="no-such-model", epochs=1, train_size=4, val_size=4
@@ -500,7 +500,7 @@ def test_checkpoints_trained_on_the_world_are_offered_first(tmp_path: Path) -> N
     """A world-independent mePFRNN trained on a small world has a small validation MSE_c there;
     on another world the catalog still lists that world's own checkpoints first, each group
     best validation MSE_c first."""
-    from app.catalog import CheckpointCatalog
+    from mepfrnn.lab.catalog import CheckpointCatalog
 
     small, large = get_world("world10"), get_world("world18")
     made = {
@@ -545,8 +545,8 @@ def test_drawn_estimates_are_the_current_steps(browser: Browser) -> None:
 
 
 def test_counts_use_the_right_noun_form() -> None:
-    from app.symmetry_panel import _twin_text
-    from app.text import counted
+    from mepfrnn.lab.symmetry_panel import _twin_text
+    from mepfrnn.lab.text import counted
 
     assert [counted(n, "epoch") for n in (0, 1, 2)] == ["0 epochs", "1 epoch", "2 epochs"]
     assert counted(1, "symmetry") == "1 symmetry" and counted(4, "symmetry") == "4 symmetries"

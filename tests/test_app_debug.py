@@ -14,12 +14,12 @@ import torch
 from lab_client import wait_for
 from test_app import Browser, last_notice, names, node, open_tab
 
-from app.controls import FORWARD
-from app.failures_panel import FailuresPanel, SearchState
-from app.server import Lab, LabConfig
-from app.symmetry_panel import GHOST_STYLE, SymmetryPanel, mode_colors
 from mepfrnn.filters import registry
 from mepfrnn.filters.base import Filter
+from mepfrnn.lab.controls import FORWARD
+from mepfrnn.lab.failures_panel import FailuresPanel, SearchState
+from mepfrnn.lab.server import Lab, LabConfig
+from mepfrnn.lab.symmetry_panel import GHOST_STYLE, SymmetryPanel, mode_colors
 from mepfrnn.modes import ambiguity, find_modes
 from mepfrnn.simulate import simulate
 from mepfrnn.specs import build_filter

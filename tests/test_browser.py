@@ -21,7 +21,7 @@ import pytest
 from lab_client import wait_for
 from PIL import Image
 
-from app.server import Lab, LabConfig
+from mepfrnn.lab.server import Lab, LabConfig
 
 pytestmark = pytest.mark.browser
 

@@ -83,7 +83,7 @@ def serve(args: argparse.Namespace) -> int:
     # process-wide setting, so it belongs to the process that serves, not to the Lab object.
     import torch
 
-    from app.server import Lab, LabConfig  # the app pulls in viser: import only when serving
+    from mepfrnn.lab.server import Lab, LabConfig  # pulls in viser: import only when serving
 
     torch.set_num_threads(1)
 
