@@ -148,8 +148,17 @@ class _Checker:
         dist = np.linalg.norm(points[:, :, None, :] - self.beacons[None, None], axis=-1)
         return (dist < self.tol).sum(-1)
 
-    def _one_way(self, mats: np.ndarray, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(ok, overlap) per candidate for the forward direction only."""
+    def _beacons_one_way(self, mats: np.ndarray, ts: np.ndarray) -> np.ndarray:
+        """Per candidate (C,): every beacon's image inside the world lands on as many beacons
+        as the beacon itself does (forward direction only)."""
+        b_images = np.einsum("cij,mj->cmi", mats, self.beacons) + ts[:, None]  # (C, M, 2)
+        b_inside = self._inside(b_images)
+        counts = self._count(b_images)
+        return ((counts == self.self_count[None]) | ~b_inside).all(1)
+
+    def _cells_one_way(self, mats: np.ndarray, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(ok, overlap) per candidate: cell centres map onto cell centres of the same kind
+        wherever the image lies inside the world (forward direction only)."""
         images = np.einsum("cij,nj->cni", mats, self.cells) + ts[:, None]  # (C, N, 2)
         floor = np.floor(images)
         aligned = np.abs(images - floor - 0.5).max(-1) < self.tol  # (C, N)
@@ -162,25 +171,33 @@ class _Checker:
         ix = np.clip(floor[..., 0], 0, self.world.width - 1).astype(int)
         iy = np.clip(floor[..., 1], 0, self.world.height - 1).astype(int)
         same = self.blocked[iy, ix] == self.cell_blocked[None]
-        cells_ok = (aligned.all(1)) & (same | ~inside).all(1)
-        overlap = inside.sum(1)
-
-        b_images = np.einsum("cij,mj->cmi", mats, self.beacons) + ts[:, None]  # (C, M, 2)
-        b_inside = self._inside(b_images)
-        counts = self._count(b_images)
-        beacons_ok = ((counts == self.self_count[None]) | ~b_inside).all(1)
-        return cells_ok & beacons_ok, overlap
+        return (aligned.all(1)) & (same | ~inside).all(1), inside.sum(1)
 
     def check(self, mats: np.ndarray, ts: np.ndarray) -> np.ndarray:
         """True per candidate (C,) when it matches cells and beacons on the overlap, both ways,
-        and the overlap holds at least one cell."""
+        and the overlap holds at least one cell.
+
+        Beacons are checked first (M points, cheap) and cells (every cell of the world) only
+        for the candidates that pass, in chunks of a few million points, so a 1000 x 1000
+        world without symmetry is rejected in well under a second and memory stays bounded."""
+        ok = np.zeros(len(mats), dtype=bool)
         if len(mats) == 0:
-            return np.zeros(0, dtype=bool)
+            return ok
         inv_m = np.transpose(mats, (0, 2, 1))
         inv_t = -np.einsum("cij,cj->ci", inv_m, ts)
-        ok_fwd, overlap = self._one_way(mats, ts)
-        ok_inv, _ = self._one_way(inv_m, inv_t)
-        return ok_fwd & ok_inv & (overlap > 0)
+        chunk = max(1, (1 << 21) // max(len(self.beacons) ** 2, len(self.cells)))
+        for start in range(0, len(mats), chunk):
+            part = slice(start, start + chunk)
+            ok[part] = self._beacons_one_way(mats[part], ts[part])
+            ok[part] &= self._beacons_one_way(inv_m[part], inv_t[part])
+        for start in range(0, len(mats), chunk):
+            index = np.flatnonzero(ok[start : start + chunk]) + start
+            if len(index) == 0:
+                continue
+            ok_fwd, overlap = self._cells_one_way(mats[index], ts[index])
+            ok_inv, _ = self._cells_one_way(inv_m[index], inv_t[index])
+            ok[index] = ok_fwd & ok_inv & (overlap > 0)
+        return ok
 
 
 def _divisors_below(n: int) -> list[int]:
@@ -203,7 +220,7 @@ def _fmt(v: float) -> str:
     return f"{v:g}"
 
 
-def _compute_symmetries(world: World, tol: float) -> list[Symmetry]:
+def _compute_symmetries(world: World, tol: float, local: bool = True) -> list[Symmetry]:
     checker = _Checker(world, tol)
     group = _point_group(world)
     result: list[Symmetry] = []
@@ -212,6 +229,8 @@ def _compute_symmetries(world: World, tol: float) -> list[Symmetry]:
             continue
         if name == "identity" or checker.check(matrix[None], t[None])[0]:
             result.append(_symmetry(name, matrix, t, "exact"))
+    if not local:
+        return result
 
     px = _period(checker, world.width, 0)
     py = _period(checker, world.height, 1)
@@ -251,16 +270,19 @@ def _symmetry(name: str, matrix: np.ndarray, t: np.ndarray, kind: SymmetryKind) 
     )
 
 
-_CACHE: dict[tuple[str, float], list[Symmetry]] = {}
+_CACHE: dict[tuple[str, float, bool], list[Symmetry]] = {}
 
 
-def world_symmetries(world: World, tol: float = 1e-6) -> list[Symmetry]:
-    """Exact then local symmetries of ``world`` (identity first); cached per geometry."""
+def world_symmetries(world: World, tol: float = 1e-6, *, local: bool = True) -> list[Symmetry]:
+    """Exact then local symmetries of ``world`` (identity first); cached per geometry.
+
+    ``local=False`` skips the local search, whose cost grows with the number of motif
+    translations (seconds on a 40x40 tiled world): the exact group alone is cheap on any map."""
     if not (tol > 0 and math.isfinite(tol)):
         raise MepfrnnError(f"symmetry tolerance must be a positive number, got {tol}")
-    key = (world.fingerprint(), float(tol))
+    key = (world.fingerprint(), float(tol), bool(local))
     if key not in _CACHE:
-        _CACHE[key] = _compute_symmetries(world, tol)
+        _CACHE[key] = _compute_symmetries(world, tol, local)
     return list(_CACHE[key])
 
 

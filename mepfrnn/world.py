@@ -31,6 +31,11 @@ from mepfrnn.geometry import WorldTensors
 FREE_CHARS = frozenset(".0 ")
 BLOCKED_CHARS = frozenset("#1")
 WORLDS_DIR = Path(__file__).resolve().parent.parent / "worlds"
+#: Bounds of the format: sides up to 1000 cells and up to 1000 beacons, so the filters' lookup
+#: tables of any valid world build in seconds (about 5 s for 1000 x 1000 cells with 1000
+#: beacons on one core) and fit in memory; the shipped worlds have at most 81 beacons.
+MAX_SIDE = 1000
+MAX_BEACONS = 1000
 
 
 class Rect(BaseModel):
@@ -51,11 +56,11 @@ class World(BaseModel):
 
     # Starts with a letter or digit: no ".", "..", or hidden names that a path would misread.
     name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
-    width: int = Field(gt=0, le=1000)
-    height: int = Field(gt=0, le=1000)
+    width: int = Field(gt=0, le=MAX_SIDE)
+    height: int = Field(gt=0, le=MAX_SIDE)
     grid: list[str] | None = None
     rects: list[Rect] = Field(default_factory=list)
-    beacons: list[tuple[float, float]] = Field(min_length=1)
+    beacons: list[tuple[float, float]] = Field(min_length=1, max_length=MAX_BEACONS)
     description: str = ""
 
     @model_validator(mode="after")

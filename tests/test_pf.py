@@ -222,6 +222,45 @@ def test_range_table_is_within_its_error_bound(shipped_world: World) -> None:
     assert torch.equal(free, tensors.is_free(torch.stack([x, y], -1)))
 
 
+def _crowded_world(seed: int) -> World:
+    """A 30 x 20 world with 300 random beacons, an obstacle block, and ties on a lattice."""
+    g = torch.Generator().manual_seed(seed)
+    points = (torch.rand(280, 2, generator=g) * torch.tensor([30.0, 20.0])).tolist()
+    lattice = [(float(x), float(y)) for x in range(5, 25, 5) for y in range(4, 20, 4)]
+    beacons = [(float(x), float(y)) for x, y in points] + lattice
+    rects = [{"x": 10, "y": 5, "w": 4, "h": 6}]
+    return World(name=f"crowded{seed}", width=30, height=20, rects=rects, beacons=beacons)
+
+
+def test_tiled_candidate_search_is_exact(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Past DIRECT_PAIRS cell x beacon pairs the candidates are searched tile first, then cell
+    by cell: the range table (at every cell centre) and the MKF's beacon grid (anywhere) still
+    equal a brute-force top-k over all beacons."""
+    from mepfrnn.filters import beacon_grid
+
+    world = _crowded_world(3)
+    tensors = world.tensors()
+    table = RangeTable(tensors, SIM.num_beacons)
+    assert table.num_cells * len(world.beacons) > beacon_grid.DIRECT_PAIRS  # the tiled path
+    x, y = table.cell_centres()
+    inside = (x > 0) & (x < world.width) & (y > 0) & (y < world.height)
+    truth = tensors.beacon_distances(
+        torch.stack([x[inside], y[inside]], -1).float(), SIM.num_beacons
+    )
+    assert torch.allclose(table.distances[:, inside].T, truth, atol=1e-5)
+
+    monkeypatch.setattr(beacon_grid, "DIRECT_PAIRS", 1 << 12)  # force tiles on the MKF grid
+    grid = BeaconGrid(_crowded_world(4).tensors(), SIM.num_beacons)
+    tensors = _crowded_world(4).tensors()
+    g = torch.Generator().manual_seed(5)
+    px = (torch.rand(2, 5000, generator=g) * 30).clamp(max=30 - 1e-3)
+    py = (torch.rand(2, 5000, generator=g) * 20).clamp(max=20 - 1e-3)
+    px[:, :500] = torch.round(px[:, :500])  # on cell edges, where lattice beacons tie
+    expected = tensors.beacon_distances(torch.stack([px, py], -1), SIM.num_beacons)
+    got = torch.stack(grid.nearest(px, py, grid.cell_index(px, py))[0], -1)
+    assert torch.allclose(got, expected, atol=1e-5)
+
+
 def test_range_table_squared_error_matches_a_hand_computation() -> None:
     world = get_world("labyrinth")
     table = RangeTable(world.tensors(), SIM.num_beacons)

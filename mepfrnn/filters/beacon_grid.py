@@ -195,25 +195,70 @@ def _insert(
 
 def _tables(tensors: WorldTensors, k: int, grid: FineGrid) -> tuple[torch.Tensor, torch.Tensor]:
     """Candidate coordinates x and y, each (C, cells), padded with far-away beacons."""
-    candidates = _candidates(tensors.beacons.double().cpu(), k, grid.n, grid.nx, grid.ny)
+    cands = candidates(tensors.beacons.double().cpu(), k, grid.n, grid.nx, grid.ny)
     beacons = torch.cat([tensors.beacons.float().cpu(), torch.full((1, 2), -FAR)])
-    cand_x = beacons[candidates, 0].contiguous()
-    cand_y = beacons[candidates, 1].contiguous()
+    cand_x = beacons[cands, 0].contiguous()
+    cand_y = beacons[cands, 1].contiguous()
     return cand_x.to(tensors.device), cand_y.to(tensors.device)
 
 
-def _candidates(beacons: torch.Tensor, k: int, n: int, nx: int, ny: int) -> torch.Tensor:
-    """(C, nx * ny) long: each fine cell's candidate beacons (index M pads), nearest first."""
+#: Cell x beacon pairs one pass may test; past it, candidates are first found per tile of cells.
+DIRECT_PAIRS = 1 << 24
+
+
+def candidates(beacons: torch.Tensor, k: int, n: int, nx: int, ny: int) -> torch.Tensor:
+    """(C, nx * ny) long: each fine cell's candidate beacons (index M pads), nearest first.
+
+    Cell ``i`` is the square of side ``1/n`` whose lower-left corner is
+    ``((i % nx - 1) / n, (i // nx - 1) / n)`` (a :class:`FineGrid`, margin included). Testing
+    every cell against every beacon costs cells x M; on a big world with many beacons (1000 x 1000
+    cells, 1000 beacons) that is minutes. So past :data:`DIRECT_PAIRS` the search runs twice:
+    first for square tiles of ``t x t`` cells (few enough that tiles x M fits the budget), then
+    for each cell against only its tile's candidates. Exact: a cell's candidate is its tile's
+    too (the beacon's distance to the tile is at most that to the cell, and the tile's radius,
+    the k-th smallest farthest distance, at least the cell's).
+    """
     m = beacons.shape[0]
-    size = 1.0 / n
-    bx, by = beacons[:, 0], beacons[:, 1]
-    lists: list[torch.Tensor] = []
-    chunk = max(1, (1 << 22) // max(m, 1))
+    if nx * ny * m <= DIRECT_PAIRS:
+        return _search(beacons, k, 1.0 / n, nx, ny, -1.0 / n, None).T.contiguous()
+    t = 2
+    while math.ceil(nx / t) * math.ceil(ny / t) * m > DIRECT_PAIRS:
+        t *= 2
+    tx, ty = math.ceil(nx / t), math.ceil(ny / t)
+    tiles = _search(beacons, k, t / n, tx, ty, -1.0 / n, None)
     cells = torch.arange(nx * ny)
+    tile_of = (cells % nx) // t + ((cells // nx) // t) * tx
+    return _search(beacons, k, 1.0 / n, nx, ny, -1.0 / n, tiles[tile_of]).T.contiguous()
+
+
+def _search(
+    beacons: torch.Tensor,
+    k: int,
+    size: float,
+    nx: int,
+    ny: int,
+    origin: float,
+    among: torch.Tensor | None,
+) -> torch.Tensor:
+    """(nx * ny, C) long: the candidate beacons of each square (side ``size``, lower-left
+    corner ``origin + (i % nx, i // nx) * size``), nearest to its centre first, padded with M.
+    ``among`` (squares, C') restricts each square to those beacons (M pads)."""
+    m = beacons.shape[0]
+    padded = torch.cat([beacons, torch.full((1, 2), -FAR, dtype=beacons.dtype)])
+    width_in = m if among is None else among.shape[1]
+    chunk = max(1, (1 << 22) // max(width_in, 1))
+    squares = torch.arange(nx * ny)
+    lists: list[torch.Tensor] = []
     for start in range(0, nx * ny, chunk):
-        index = cells[start : start + chunk]
-        x0 = ((index % nx).double() - 1.0)[:, None] * size
-        y0 = ((index // nx).double() - 1.0)[:, None] * size
+        index = squares[start : start + chunk]
+        if among is None:
+            ids = None
+            bx, by = beacons[:, 0], beacons[:, 1]
+        else:
+            ids = among[start : start + chunk]
+            bx, by = padded[ids, 0], padded[ids, 1]
+        x0 = (index % nx).double()[:, None] * size + origin
+        y0 = (index // nx).double()[:, None] * size + origin
         gap_x = torch.clamp(torch.maximum(x0 - bx, bx - (x0 + size)), min=0.0)
         gap_y = torch.clamp(torch.maximum(y0 - by, by - (y0 + size)), min=0.0)
         near = torch.hypot(gap_x, gap_y)
@@ -223,14 +268,15 @@ def _candidates(beacons: torch.Tensor, k: int, n: int, nx: int, ny: int) -> torc
         )
         radius = far.kthvalue(k, dim=1).values[:, None]
         member = near < radius - 1e-9
-        # Members sorted by their distance to the cell centre; non-members pushed to the end.
+        # Members sorted by their distance to the square's centre; non-members pushed last.
         centre = torch.hypot(x0 + size / 2 - bx, y0 + size / 2 - by)
         key = torch.where(member, centre, math.inf)
-        order = key.argsort(dim=1)
-        count = int(member.sum(1).max())
-        chosen = order[:, : max(count, k)]
-        chosen = torch.where(member.gather(1, chosen), chosen, m)
-        lists.append(chosen)
+        count = min(max(int(member.sum(1).max()), k), key.shape[1])
+        chosen = key.topk(count, dim=1, largest=False, sorted=True).indices
+        valid = member.gather(1, chosen)
+        if ids is not None:
+            chosen = ids.gather(1, chosen)
+        lists.append(torch.where(valid, chosen, m))
     width = max(t.shape[1] for t in lists)
-    padded = [torch.nn.functional.pad(t, (0, width - t.shape[1]), value=m) for t in lists]
-    return torch.cat(padded, 0).T.contiguous()
+    padded_lists = [torch.nn.functional.pad(t, (0, width - t.shape[1]), value=m) for t in lists]
+    return torch.cat(padded_lists, 0)

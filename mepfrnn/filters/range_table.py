@@ -22,6 +22,7 @@ import math
 
 import torch
 
+from mepfrnn.filters.beacon_grid import DIRECT_PAIRS, FAR, candidates
 from mepfrnn.filters.fine_grid import FineGrid, cached_table, geometry_key, subdivisions_for
 from mepfrnn.geometry import WorldTensors
 
@@ -79,13 +80,29 @@ class RangeTable(FineGrid):
 
 
 def _distances(tensors: WorldTensors, k: int, grid: FineGrid) -> torch.Tensor:
-    """(k, cells) float32: sorted k smallest distances from each cell centre (float64 maths)."""
+    """(k, cells) float32: sorted k smallest distances from each cell centre (float64 maths).
+
+    Each centre is tested against every beacon while that is cheap; past
+    :data:`~mepfrnn.filters.beacon_grid.DIRECT_PAIRS` cell x beacon pairs only against the
+    cell's candidate beacons (:func:`~mepfrnn.filters.beacon_grid.candidates`, exact), so a big
+    world with many beacons builds in seconds, not minutes."""
     x, y = grid.cell_centres()
     beacons = tensors.beacons.double().cpu()
-    chunk = max(1, (1 << 22) // beacons.shape[0])
+    m = beacons.shape[0]
+    among = None
+    if grid.num_cells * m > DIRECT_PAIRS:
+        among = candidates(beacons, k, grid.n, grid.nx, grid.ny).T  # (cells, C), M pads
+        beacons = torch.cat([beacons, torch.full((1, 2), -FAR, dtype=beacons.dtype)])
+    width = m if among is None else among.shape[1]
+    chunk = max(1, (1 << 22) // width)
     rows = []
     for start in range(0, grid.num_cells, chunk):
         cx, cy = x[start : start + chunk, None], y[start : start + chunk, None]
-        d2 = (cx - beacons[:, 0]).square_().add_((cy - beacons[:, 1]).square_())
+        if among is None:
+            bx, by = beacons[:, 0], beacons[:, 1]
+        else:
+            ids = among[start : start + chunk]
+            bx, by = beacons[ids, 0], beacons[ids, 1]
+        d2 = (cx - bx).square_().add_((cy - by).square_())
         rows.append(torch.topk(d2, k, dim=1, largest=False, sorted=True).values.sqrt_())
     return torch.cat(rows).T.float().contiguous().to(tensors.device)
