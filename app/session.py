@@ -178,11 +178,12 @@ class Session:
 
     # --- changing ---------------------------------------------------------------------------
 
-    def set_world(self, name: str, seed: int | None = None) -> None:
+    def set_world(self, name: str | World, seed: int | None = None) -> None:
         """Switch to a world by name and start a new trajectory in it (the same seed unless
-        given). Neural slots keep a checkpoint only if it fits the new world."""
+        given). Neural slots keep a checkpoint only if it fits the new world. A ``World``
+        object is shown as it is, without the catalog (the editor's unsaved drafts)."""
         with self.lock:
-            world = self.worlds.get(name)
+            world = name if isinstance(name, World) else self.worlds.get(name)
             first = self.world is None
             if seed is None:
                 seed = self.trajectory.seed if self.trajectory is not None else 0
