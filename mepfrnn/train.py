@@ -660,6 +660,11 @@ def _train_locked(
     best = previous_best
     if state is not None:
         _restore(model, optimizer, state, out_dir)
+    else:
+        # An epoch-0 last.pt before any checkpoint: a kill after the first best checkpoint but
+        # before the first epoch's last.pt still leaves a run that --resume continues (and
+        # _resume_best keeps that checkpoint unless the rerun epoch beats it).
+        _save_last(out_dir, kind, world, config, epoch, clock, None, best, model, optimizer)
 
     loss_fn = LOSSES[config.loss or cls.loss_name]
     wall_budget = config.minutes * 60.0 if config.minutes is not None else None

@@ -534,3 +534,39 @@ def test_a_refused_run_leaves_no_folder_behind(tmp_path: Path, tiny_kinds) -> No
     with pytest.raises(MepfrnnError):
         train(tiny.tiny_world(), "tiny", config(tmp_path, model_args={"nope": 1}), out)
     assert not out.exists()
+
+
+def test_a_kill_between_first_checkpoint_and_last_pt_is_resumable(
+    tmp_path: Path, tiny_kinds, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A run killed after writing its first best checkpoint but before that epoch's last.pt
+    resumes from the epoch-0 state; the checkpoint on disk is kept (never overwritten by a
+    worse rerun) and plain `train` points at --resume instead of losing it."""
+    import mepfrnn.train as train_module
+
+    world, out = tiny.tiny_world(), tmp_path / "run"
+    real_save_last = train_module._save_last
+    calls: list[int] = []
+
+    def dying_save_last(*args, **kwargs) -> None:
+        calls.append(args[4])  # the epoch
+        if args[4] == 1:
+            raise KeyboardInterrupt  # the kill, right after epoch 1's checkpoint
+        real_save_last(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "_save_last", dying_save_last)
+    with pytest.raises(KeyboardInterrupt):
+        train(world, "tiny", config(tmp_path, epochs=2), out, progress=False)
+    monkeypatch.setattr(train_module, "_save_last", real_save_last)
+    assert calls == [0, 1]
+    best_before = read_manifest(out).best
+    weights_before = (out / "weights.pt").read_bytes()
+    with pytest.raises(MepfrnnError, match="already holds a training run"):
+        train(world, "tiny", config(tmp_path, epochs=2), out, progress=False)
+    result = train(world, "tiny", config(tmp_path, epochs=2), out, resume=True, progress=False)
+    assert result.epochs == 2
+    assert [line["epoch"] for line in metrics(out)] == [1, 2]
+    after = read_manifest(out).best
+    assert after.val_mse_c <= best_before.val_mse_c
+    if after.val_mse_c == best_before.val_mse_c:
+        assert (out / "weights.pt").read_bytes() == weights_before
