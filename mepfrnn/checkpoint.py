@@ -337,6 +337,12 @@ def load_checkpoint(
         safe_torch_load(weights_path, "checkpoint weights"), model, weights_path
     )
     model.load_state_dict(state)
+    built = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    if built != manifest.num_parameters:
+        raise MepfrnnError(
+            f"checkpoint {directory}: its manifest says {manifest.num_parameters} parameters but "
+            f"its config builds a model of {built} (a manifest edited or from another version)"
+        )
     model.precision = manifest.train_config.get("precision", "float32")
     return model.to(device).eval(), manifest
 

@@ -243,6 +243,23 @@ def test_state_dict_shape_mismatch(tmp_path: Path, tiny_kinds: None) -> None:
     assert "model config" in one_line_error(lambda: load_checkpoint(tmp_path / "ck"))
 
 
+@pytest.mark.parametrize(
+    ("field", "value", "expected"),
+    [
+        ("num_parameters", 12345, "manifest says 12345 parameters but its config builds"),
+        ("best", {"val_mse_c": float("nan"), "val_fse": 1.0, "epoch": 1}, "finite number"),
+    ],
+)
+def test_manifest_that_disagrees_or_holds_nan_is_refused(
+    tmp_path: Path, tiny_kinds: None, field: str, value: object, expected: str
+) -> None:
+    save(tmp_path / "ck")
+    manifest = json.loads((tmp_path / "ck" / MANIFEST_NAME).read_text())
+    manifest[field] = value
+    (tmp_path / "ck" / MANIFEST_NAME).write_text(json.dumps(manifest))
+    assert expected in one_line_error(lambda: load_checkpoint(tmp_path / "ck"))
+
+
 def test_missing_keys_in_weights(tmp_path: Path, tiny_kinds: None) -> None:
     save(tmp_path / "ck")
     path = tmp_path / "ck" / WEIGHTS_NAME
