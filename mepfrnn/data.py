@@ -70,7 +70,30 @@ def load_trajectories(path: Path) -> tuple[Trajectories, World, SimConfig, int]:
         ValidationError,
     ) as error:
         raise MepfrnnError(f"corrupt data file {path}: {one_line(error)}") from None
+    _check_arrays(arrays, config, path)
     return Trajectories(**arrays), world, config, seed
+
+
+def _check_arrays(arrays: dict[str, torch.Tensor], config: SimConfig, path: Path) -> None:
+    """Shapes that agree with each other and with the file's own config, finite numbers: a
+    damaged or hand-edited cache fails here in one line, not deep inside a filter."""
+    n = arrays["starts"].shape[0] if arrays["starts"].ndim else -1
+    t, k = config.steps, config.num_beacons
+    expected = {
+        "starts": (n, 3),
+        "states": (n, t, 3),
+        "motions": (n, t, 3),
+        "measurements": (n, t, k),
+        "collided": (n, t),
+    }
+    for name, shape in expected.items():
+        if tuple(arrays[name].shape) != shape:
+            raise MepfrnnError(
+                f"corrupt data file {path}: '{name}' has shape {tuple(arrays[name].shape)}, "
+                f"expected {shape} ({n} trajectories of {t} steps, {k} ranges)"
+            )
+        if arrays[name].is_floating_point() and not bool(torch.isfinite(arrays[name]).all()):
+            raise MepfrnnError(f"corrupt data file {path}: '{name}' holds NaN or infinity")
 
 
 def one_line(error: BaseException) -> str:
@@ -114,6 +137,7 @@ def load_or_simulate(
                 cached_world.fingerprint() == world.fingerprint()
                 and cached_config == config
                 and cached_seed == seed
+                and len(trajectories) == size
             )
             if same:
                 return trajectories

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -209,3 +210,32 @@ def test_corrupt_data_file_is_a_clear_error(tmp_path: Path) -> None:
             4,
             data_dir=tmp_path,
         )
+
+
+@pytest.mark.parametrize(
+    ("damage", "expected"),
+    [
+        ("truncate", "'states' has shape (3, 8, 3), expected (5, 8, 3)"),
+        ("nan", "'measurements' holds NaN"),
+    ],
+)
+def test_damaged_data_cache_is_refused_on_load_and_regenerated(
+    tmp_path: Path, shipped_worlds: dict[str, World], damage: str, expected: str
+) -> None:
+    """Arrays that disagree with each other or with the file's config, or hold NaN, fail in one
+    line on load; the cache behind load_or_simulate is derived data and is simulated again."""
+    world, config = shipped_worlds["world10"], SimConfig(steps=8)
+    good = load_or_simulate(world, "val", 5, config, data_dir=tmp_path)
+    path = split_path(tmp_path, world, "val", 5, config)
+    with np.load(path) as data:
+        arrays = {key: data[key] for key in data.files}
+    if damage == "truncate":
+        arrays["states"] = arrays["states"][:3]
+    else:
+        arrays["measurements"][1, 2, 0] = np.nan
+    np.savez_compressed(path, **arrays)
+    with pytest.raises(MepfrnnError, match=re.escape(expected)):
+        load_trajectories(path)
+    again = load_or_simulate(world, "val", 5, config, data_dir=tmp_path)
+    assert torch.equal(again.measurements, good.measurements)
+    assert load_trajectories(path)[0].states.shape == (5, 8, 3)
