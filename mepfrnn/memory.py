@@ -18,11 +18,11 @@ def available_bytes() -> int | None:
         return None
 
 
-def check_fits(needed: float, what: str) -> None:
+def check_fits(needed: float, what: str, hint: str = "use fewer") -> None:
     """Refuse ``what`` when its estimated ``needed`` bytes exceed the available share."""
     available = available_bytes()
     if available is not None and needed > SHARE * available:
         raise MepfrnnError(
             f"{what} needs about {needed / 2**30:.1f} GiB, more than the "
-            f"{SHARE * available / 2**30:.1f} GiB this machine has free: use fewer"
+            f"{SHARE * available / 2**30:.1f} GiB this machine has free: {hint}"
         )

@@ -49,6 +49,7 @@ from mepfrnn.checkpoint import (
 from mepfrnn.data import load_or_simulate
 from mepfrnn.devices import resolve_device
 from mepfrnn.errors import MepfrnnError, describe_validation_error
+from mepfrnn.memory import check_fits
 from mepfrnn.metrics import LOSSES, fse, mse_c
 from mepfrnn.models.base import NeuralModel, Precision
 from mepfrnn.progress import Progress
@@ -228,7 +229,19 @@ def build_model(kind: str, world: World, config: TrainConfig) -> NeuralModel:
         raise MepfrnnError(describe_validation_error(error, f"{kind} model config")) from None
     except TypeError as error:
         raise MepfrnnError(f"{kind} model config: {error}") from None
+    with torch.device("meta"):  # the size first, without allocating a byte
+        size = sum(p.numel() for p in cls(model_config, world, config.sim).parameters())
+    # Training holds each parameter four times in float32 (weight, gradient, two Adam moments).
+    check_fits(
+        TRAINING_BYTES_PER_PARAMETER * size,
+        f"training a {size:,}-parameter {kind}",
+        "use a smaller world or model",
+    )
     return cls(model_config, world, config.sim)
+
+
+#: float32 weight, gradient and the optimizer's two moments.
+TRAINING_BYTES_PER_PARAMETER = 16
 
 
 def make_optimizer(model: NeuralModel, config: TrainConfig) -> torch.optim.Optimizer:

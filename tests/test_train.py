@@ -570,3 +570,19 @@ def test_a_kill_between_first_checkpoint_and_last_pt_is_resumable(
     assert after.val_mse_c <= best_before.val_mse_c
     if after.val_mse_c == best_before.val_mse_c:
         assert (out / "weights.pt").read_bytes() == weights_before
+
+
+def test_a_model_too_big_for_memory_is_refused_before_allocating(
+    tmp_path: Path, tiny_kinds, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    """The parameter count is taken on the meta device (no allocation) and checked against
+    the free memory: exit 2, one line naming the model's size, no run folder left behind."""
+    import mepfrnn.memory as memory
+
+    monkeypatch.setattr(memory, "available_bytes", lambda: 1000)
+    out = tmp_path / "run"
+    code = main(cli_args(tmp_path, out))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "-parameter tiny needs about" in err[0] and "smaller world or model" in err[0]
+    assert not out.exists()
