@@ -196,12 +196,18 @@ class JobManager:
     # --- acting -----------------------------------------------------------------------------
 
     def _out_dir(self, request: TrainRequest) -> Path:
+        """A new run folder, created here (mkdir is atomic): jobs started in the same second,
+        by this server or another sharing the folder, never get the same one."""
         stamp = time.strftime("%Y%m%d-%H%M%S")
         base = f"{request.model}-{request.world}-{stamp}"
+        self.checkpoints_root.mkdir(parents=True, exist_ok=True)
         for n in itertools.count(1):
             candidate = self.checkpoints_root / (base if n == 1 else f"{base}-{n}")
-            if not candidate.exists():
-                return candidate
+            try:
+                candidate.mkdir()
+            except FileExistsError:
+                continue
+            return candidate
         raise AssertionError("unreachable")
 
     def command(self, request: TrainRequest, out_dir: Path) -> list[str]:

@@ -446,6 +446,23 @@ def test_failed_job_reports_its_last_stderr_line(lab: Lab) -> None:
     assert job.error and "no-such-model" in job.error
 
 
+def test_jobs_started_in_the_same_second_get_their_own_folders(tmp_path: Path) -> None:
+    """Run folders are created atomically when a job starts: two managers (two servers) sharing
+    a checkpoints folder, starting jobs at once, never share one."""
+    from mepfrnn.lab.training import JobManager, TrainRequest
+
+    request = TrainRequest.parse(
+        world="world10", model="mepfrnn", epochs=1, train_size=4, val_size=4
+    )
+    managers = [
+        JobManager(tmp_path / "ckpt", tmp_path / "logs", python="/bin/true", max_running=9)
+        for _ in range(2)
+    ]
+    jobs = [manager.start(request) for _ in range(3) for manager in managers]
+    folders = {job.out_dir for job in jobs}
+    assert len(folders) == len(jobs) and all(folder.is_dir() for folder in folders)
+
+
 # --- the command ----------------------------------------------------------------------------
 
 
