@@ -43,7 +43,11 @@ from mepfrnn.lab.training import JobManager
 from mepfrnn.world import World
 
 #: Modules that register panels; adding an extension is one line here.
-PANEL_MODULES: list[str] = ["mepfrnn.lab.symmetry_panel", "mepfrnn.lab.failures_panel"]
+PANEL_MODULES: list[str] = [
+    "mepfrnn.lab.symmetry_panel",
+    "mepfrnn.lab.failures_panel",
+    "mepfrnn.lab.editor_panel",
+]
 
 
 @dataclass(frozen=True)
