@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mepfrnn.checkpoint import find_checkpoints
+from mepfrnn.checkpoint import find_checkpoints, load_checkpoint
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.world import World, load_world, world_from_json
 
@@ -34,10 +34,14 @@ class WorldEntry:
 
 
 class WorldCatalog:
-    """The world files of one directory (JSON, or reference CSV grids), by file stem."""
+    """The world files of one directory (JSON, or reference CSV grids), by file stem.
 
-    def __init__(self, directory: Path) -> None:
+    ``min_beacons`` (the lab passes ``SimConfig.num_beacons``): a world with fewer beacons than
+    one measurement needs is refused like an invalid file (no filter could run on it)."""
+
+    def __init__(self, directory: Path, min_beacons: int = 0) -> None:
         self.directory = Path(directory).resolve()
+        self.min_beacons = int(min_beacons)
         self._lock = threading.Lock()
         self._entries: dict[str, WorldEntry] = {}
         self.version = 0  # bumped whenever the set of files or their contents changes
@@ -65,7 +69,9 @@ class WorldCatalog:
                     entries[name] = old
                     continue
                 try:
-                    entries[name] = WorldEntry(name, path, stamp, load_world(path), None)
+                    world = load_world(path)
+                    self.check_usable(world, path.name)
+                    entries[name] = WorldEntry(name, path, stamp, world, None)
                 except MepfrnnError as error:
                     entries[name] = WorldEntry(name, path, stamp, None, str(error))
             changed = entries != self._entries
@@ -73,6 +79,14 @@ class WorldCatalog:
                 self._entries = entries
                 self.version += 1
             return changed
+
+    def check_usable(self, world: World, filename: str) -> None:
+        """Refuse a world the lab could not run a filter on (too few beacons)."""
+        if len(world.beacons) < self.min_beacons:
+            raise MepfrnnError(
+                f"'{filename}': world '{world.name}' has {len(world.beacons)} beacons, fewer "
+                f"than the {self.min_beacons} nearest ones the measurement needs"
+            )
 
     def names(self) -> list[str]:
         """Names of the valid worlds, sorted."""
@@ -120,6 +134,7 @@ class WorldCatalog:
         except UnicodeDecodeError:
             raise MepfrnnError(f"'{filename}' is not UTF-8 text") from None
         world = world_from_json(text, filename)
+        self.check_usable(world, filename)  # refused before anything is written
         if world.name != path.stem:
             raise MepfrnnError(
                 f"'{filename}': the world is named '{world.name}'; name the file "
@@ -180,15 +195,53 @@ def _choice(info: Any) -> CheckpointChoice:
 
 class CheckpointCatalog:
     """The usable checkpoints under one directory, as ``mepfrnn.checkpoint`` finds them (which
-    also decides which fit a world: world-specific kinds only their own world)."""
+    also decides which fit a world: world-specific kinds only their own world).
+
+    Every checkpoint is loaded once when catalogued (again only when its files change): one
+    whose manifest reads but whose weights do not load is listed nowhere; :meth:`errors` gives
+    its one-line reason, so the app can announce it."""
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self._lock = threading.Lock()
         self._stamp: tuple[Any, ...] | None = None
         self._fits: dict[str, list[CheckpointChoice]] = {}  # by world fingerprint
+        self._checked: dict[Path, tuple[tuple[Any, ...], str | None]] = {}  # stamp, error
         self.version = 0
         self.rescan()
+
+    def _file_stamp(self, directory: Path) -> tuple[Any, ...]:
+        stamp = []
+        for name in ("manifest.json", "weights.pt"):
+            try:
+                stat = (directory / name).stat()
+                stamp.append((stat.st_size, stat.st_mtime_ns))
+            except OSError:
+                stamp.append(None)
+        return tuple(stamp)
+
+    def _broken(self, directory: Path) -> str | None:
+        """Why the checkpoint in ``directory`` cannot be loaded, or None (cached by stamp)."""
+        stamp = self._file_stamp(directory)
+        with self._lock:
+            cached = self._checked.get(directory)
+        if cached is not None and cached[0] == stamp:
+            return cached[1]
+        try:
+            load_checkpoint(directory)
+            error = None
+        except MepfrnnError as problem:
+            error = str(problem)
+        except Exception as problem:  # a broken file must never break the catalog
+            error = f"checkpoint {directory}: {type(problem).__name__}: {problem}"
+        with self._lock:
+            self._checked[directory] = (stamp, error)
+        return error
+
+    def errors(self) -> dict[Path, str]:
+        """Checkpoints whose manifest reads but whose weights do not load, with the reason."""
+        with self._lock:
+            return {path: error for path, (_, error) in self._checked.items() if error}
 
     def _dir_stamp(self) -> tuple[Any, ...]:
         """Cheap change detector: every manifest and weights file below the root, with its
@@ -213,9 +266,19 @@ class CheckpointCatalog:
             changed = stamp != self._stamp
             self._stamp = stamp
             self._fits.clear()
-            if changed:
+        if changed:  # load what is new or changed now, so errors() is complete
+            try:
+                infos = find_checkpoints(self.root)
+            except (MepfrnnError, OSError):
+                infos = []
+            present = {Path(info.path) for info in infos}
+            for path in present:
+                self._broken(path)
+            with self._lock:
+                for path in [p for p in self._checked if p not in present]:
+                    del self._checked[path]
                 self.version += 1
-            return changed
+        return changed
 
     def for_world(self, world: World, kind: str | None = None) -> list[CheckpointChoice]:
         """Checkpoints usable on this world: those trained on it first, each group best
@@ -230,7 +293,7 @@ class CheckpointCatalog:
             except (MepfrnnError, OSError):
                 infos = []
             choices = sorted(
-                (_choice(info) for info in infos),
+                (_choice(info) for info in infos if self._broken(Path(info.path)) is None),
                 key=lambda c: (
                     c.world_name != world.name,
                     c.val_mse_c is None,

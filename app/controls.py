@@ -3,6 +3,11 @@
 Every callback runs through ``ctx.guarded`` (user errors become notifications, never crashes)
 and under the session lock. While the controls mirror the session into the widgets
 (``_syncing``), the widgets' own callbacks ignore the echo.
+
+Typed values are applied on commit, not per keystroke: a browser sends a number field's value
+on every key (2, 20, 200, 2000), so a value from a browser is applied once it has not changed
+for :data:`SETTLE_S` seconds (:class:`Settler`); a refused value is reported once and the
+widget shows the last good value again.
 """
 
 from __future__ import annotations
@@ -10,6 +15,7 @@ from __future__ import annotations
 import html
 import math
 import random
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -26,7 +32,56 @@ from mepfrnn.lab.session import MAX_SEED, Frame, parse_seed
 from mepfrnn.world import World
 
 NO_CHECKPOINT = "(none fits this world: train one)"
+NO_NATIVE = "(none trained on this world)"
 BACK, FORWARD = "◀ Back", "Forward ▶"
+#: A typed value is applied once it has not changed for this long (seconds).
+SETTLE_S = 0.7
+
+
+class Settler:
+    """Runs a widget's action once its value has settled: a value set by a browser (an event
+    with a client) waits until no newer one came for ``delay`` seconds; one set from Python
+    (tests, the app itself) runs at once. ``run`` gets the value the action should apply."""
+
+    def __init__(self, run: Callable[[Callable[[], object]], None], delay: float = SETTLE_S):
+        self.run = run
+        self.delay = delay
+        self._timers: dict[int, threading.Timer] = {}
+        self._lock = threading.Lock()
+
+    def watch(self, handle: object, action: Callable[[object], object]) -> None:
+        def update(event: viser.GuiEvent) -> None:
+            value = handle.value  # type: ignore[attr-defined]
+            if event.client is None:
+                self.run(lambda: action(value))
+                return
+            key = id(handle)
+            timer = threading.Timer(self.delay, self._fire, (key, action, value))
+            timer.daemon = True
+            with self._lock:
+                old = self._timers.pop(key, None)
+                self._timers[key] = timer
+            if old is not None:
+                old.cancel()
+            timer.start()
+
+        handle.on_update(update)  # type: ignore[attr-defined]
+
+    def _fire(self, key: int, action: Callable[[object], object], value: object) -> None:
+        with self._lock:
+            self._timers.pop(key, None)
+        self.run(lambda: action(value))
+
+    @property
+    def pending(self) -> bool:
+        with self._lock:
+            return bool(self._timers)
+
+    def close(self) -> None:
+        with self._lock:
+            timers, self._timers = list(self._timers.values()), {}
+        for timer in timers:
+            timer.cancel()
 
 
 class _SlotWidgets:
@@ -115,17 +170,18 @@ class LabControls:
 
         on(self.world, lambda: s.set_world(self.world.value))
         on(self.upload, self._upload, "on_upload")
-        on(self.new, lambda: s.new_trajectory(parse_seed(self.seed.value)), "on_click")
+        on(self.new, lambda: s.new_trajectory(self._seed()), "on_click")
         on(self.random, self._random_seed, "on_click")
         on(self.pick, self._toggle_pick, "on_click")
         on(self.play, ctx.player.toggle, "on_click")
         on(self.stepper, self._step, "on_click")
         on(self.time, lambda: s.seek(int(self.time.value)))
-        on(self.speed, lambda: ctx.player.set_speed(float(self.speed.value)))
+        self.settler = Settler(self._callback)
+        self.settler.watch(self.speed, lambda v: ctx.player.set_speed(float(v)))  # type: ignore[arg-type]
         for kind, w in self.slots.items():
             on(w.toggle, lambda k=kind, w=w: s.configure(k, enabled=w.toggle.value))
             if w.particles is not None:
-                on(w.particles, lambda k=kind, w=w: self._particles(k, w))
+                self.settler.watch(w.particles, lambda v, k=kind: self._particles(k, v))
             if w.checkpoint is not None:
                 on(w.checkpoint, lambda k=kind, w=w: self._checkpoint(k, w))
 
@@ -140,9 +196,7 @@ class LabControls:
         self.ctx.player.pause()
         self.session.step(-1 if self.stepper.value == BACK else +1)
 
-    def _particles(self, kind: str, w: _SlotWidgets) -> None:
-        assert w.particles is not None
-        value = w.particles.value
+    def _particles(self, kind: str, value: object) -> None:
         if not (isinstance(value, (int, float)) and math.isfinite(value)):
             raise MepfrnnError(f"{title(kind)} particle count must be a number")
         if value != int(value):
@@ -152,8 +206,21 @@ class LabControls:
     def _checkpoint(self, kind: str, w: _SlotWidgets) -> None:
         assert w.checkpoint is not None
         path = w.paths.get(w.checkpoint.value)
-        if path is not None:
-            self.session.configure(kind, checkpoint=path)
+        if path is None:
+            return
+        self.session.configure(kind, checkpoint=path)
+        other = self.session.checkpoint_world(kind)
+        if other is not None:
+            world = self.session.world.name if self.session.world else "?"
+            self.ctx.notify(
+                "Checkpoint of another world",
+                f"{title(kind)} now runs a checkpoint trained on '{other}', not on '{world}'. "
+                "Its parameters fit any map, its knowledge does not: on an unseen map it can "
+                "do worse than guessing the middle of the free space.",
+            )
+
+    def _seed(self) -> int:
+        return parse_seed(self.seed.value, random_button="Random seed")
 
     def _random_seed(self) -> None:
         seed = random.SystemRandom().randrange(0, MAX_SEED)
@@ -194,7 +261,7 @@ class LabControls:
                 raise MepfrnnError("that click did not hit the floor")
             hit = origin - direction * (origin[2] / direction[2])
             self.set_picking(False)
-            self.session.new_trajectory(parse_seed(self.seed.value), (hit[0], hit[1]))
+            self.session.new_trajectory(self._seed(), (hit[0], hit[1]))
 
         self._callback(pick)
 
@@ -216,6 +283,7 @@ class LabControls:
                     self.seed.value = str(s.trajectory.seed)
                 self.time.max = s.steps
                 self.time.value = s.time
+                self.speed.value = self.ctx.player.speed
                 self.sync_slots()
                 self.sync_play(self.ctx.player.playing)
             finally:
@@ -235,6 +303,8 @@ class LabControls:
                         choices = self.session.checkpoint_choices(kind)
                         w.paths = {c.label(root, self.session.world): c.path for c in choices}
                         labels = tuple(w.paths) or (NO_CHECKPOINT,)
+                        if choices and self.session.native_checkpoint(kind) is None:
+                            labels = (NO_NATIVE, *labels)  # others only on explicit choice
                         if tuple(w.checkpoint.options) != labels:
                             w.checkpoint.options = labels
                         current = next(
@@ -277,8 +347,11 @@ def numbers_html(frame: Frame) -> str:
             f'<span style="display:inline-block;width:0.8em;height:0.8em;'
             f'border-radius:2px;background:{css(f.color)};margin-right:0.4em"></span>'
         )
+        source = (
+            f'<br/><small style="color:#777">{html.escape(f.source)}</small>' if f.source else ""
+        )
         rows.append(
-            f"<tr><td>{swatch}{html.escape(f.name)}</td>"
+            f"<tr><td>{swatch}{html.escape(f.name)}{source}</td>"
             f'<td style="text-align:right">{f.error:.3f}</td>'
             f'<td style="text-align:right">{f.mse:.3f}</td></tr>'
         )

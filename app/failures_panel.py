@@ -27,7 +27,6 @@ import viser
 
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.failures import Failure, FailureSearch, failure_trajectory, find_failures
-from mepfrnn.kinds import title
 from mepfrnn.lab.filters import SlotConfig
 from mepfrnn.lab.history import Trajectory
 from mepfrnn.lab.panels import Panel, register_panel
@@ -83,7 +82,19 @@ class SearchJob:
 
 
 def parse_count(value: object) -> int:
-    """The number of trajectories typed by the user: a whole number in 1..MAX_TRAJECTORIES."""
+    """The number of trajectories typed by the user: a whole number in 1..MAX_TRAJECTORIES
+    (the field is text, so the browser never rounds or clamps what was typed)."""
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            value = int(text)
+        except ValueError:
+            try:
+                value = float(text)
+            except ValueError:
+                raise MepfrnnError(
+                    f"the number of trajectories must be a whole number, not '{text}'"
+                ) from None
     if (
         isinstance(value, bool)
         or not isinstance(value, (int, float))
@@ -127,14 +138,14 @@ class FailuresPanel(Panel):
                 "it ended on a wrong **twin** of the true pose."
             )
             self.filter = gui.add_dropdown("Filter", (NO_FILTER,))
-            self.count = gui.add_number(
+            # Text, not a number field: a number field rounds and clamps in the browser
+            # (0 became 1, 2.5 became 2, 6000 became 5000) where the value must be refused.
+            self.count = gui.add_text(
                 "Trajectories",
-                DEFAULT_TRAJECTORIES,
-                min=1,
-                max=MAX_TRAJECTORIES,
-                step=1,
-                hint="How many trajectories to search (one batch)",
+                str(DEFAULT_TRAJECTORIES),
+                hint=f"How many trajectories to search (one batch), 1..{MAX_TRAJECTORIES}",
             )
+            self._good_count, self._good_seed = str(DEFAULT_TRAJECTORIES), "0"
             self.seed = gui.add_text(
                 "Search seed", "0", hint="Seed of the batch: same seed, same trajectories"
             )
@@ -165,7 +176,7 @@ class FailuresPanel(Panel):
 
     def on_slots(self) -> None:
         tracks = self.ctx.session.tracks
-        self._kinds = {title(kind): kind for kind in tracks}
+        self._kinds = {track.label: kind for kind, track in tracks.items()}
         options = tuple(self._kinds) or (NO_FILTER,)
         if tuple(self.filter.options) != options:
             self.filter.options = options
@@ -188,8 +199,18 @@ class FailuresPanel(Panel):
         """Start a search with the form's values (one per tab at a time)."""
         if self.running:
             raise MepfrnnError("a failure search is already running in this tab: cancel it first")
-        n = parse_count(self.count.value)
-        seed = parse_seed(self.seed.value)
+        try:
+            n = parse_count(self.count.value)
+        except MepfrnnError:
+            self.count.value = self._good_count  # the last good value, shown again
+            raise
+        self._good_count = str(n)
+        try:
+            seed = parse_seed(self.seed.value)
+        except MepfrnnError:
+            self.seed.value = self._good_seed
+            raise
+        self._good_seed = str(seed)
         session = self.ctx.session
         kind = self._kinds.get(self.filter.value)
         track = session.tracks.get(kind) if kind is not None else None

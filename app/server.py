@@ -31,7 +31,7 @@ class Lab:
         self.config = config or LabConfig()
         if not self.config.worlds_dir.is_dir():
             raise MepfrnnError(f"worlds folder not found: {self.config.worlds_dir}")
-        self.worlds = WorldCatalog(self.config.worlds_dir)
+        self.worlds = WorldCatalog(self.config.worlds_dir, min_beacons=self.config.sim.num_beacons)
         if not self.worlds.names():
             raise MepfrnnError(f"no valid world file in {self.config.worlds_dir}")
         self.checkpoints = CheckpointCatalog(self.config.checkpoints_dir)
@@ -45,6 +45,7 @@ class Lab:
         self._tabs_lock = threading.Lock()
         self._stop = threading.Event()
         self._known_world_errors = dict(self.worlds.errors())
+        self._known_checkpoint_errors = dict(self.checkpoints.errors())
         self._seen_versions = (self.worlds.version, self.checkpoints.version)
         self.server = viser.ViserServer(
             host=self.config.host,
@@ -112,8 +113,11 @@ class Lab:
             tab.worlds_changed(new)
 
     def checkpoints_changed(self) -> None:
+        errors = self.checkpoints.errors()
+        new = {k: v for k, v in errors.items() if self._known_checkpoint_errors.get(k) != v}
+        self._known_checkpoint_errors = dict(errors)
         for tab in self.tab_list():
-            tab.checkpoints_changed()
+            tab.checkpoints_changed(new)
 
     def jobs_changed(self, jobs: list[TrainingJob]) -> None:
         finished = [j for j in jobs if j.state is not JobState.RUNNING]

@@ -47,6 +47,7 @@ class FilterFrame:
     error: float  # xy error now
     mse: float  # MSE_c over steps 1..t
     errors: np.ndarray  # (t,) xy error of steps 1..t
+    source: str = ""  # what it runs: the checkpoint (relative to the catalog root), or ""
 
 
 @dataclass(frozen=True)
@@ -79,11 +80,13 @@ class SessionListener:
         off, a slot lost its checkpoint); the change itself went through."""
 
 
-def parse_seed(text: str) -> int:
-    """A seed typed by the user: a whole number in [0, 2**31 - 1]."""
+def parse_seed(text: str, random_button: str | None = None) -> int:
+    """A seed typed by the user: a whole number in [0, 2**31 - 1]. ``random_button`` names the
+    button that draws one, where the form has one (the empty-seed message points to it)."""
     text = text.strip()
     if not text:
-        raise MepfrnnError("the seed is empty: type a whole number or press Random")
+        where = f" or press {random_button}" if random_button else ""
+        raise MepfrnnError(f"the seed is empty: type a whole number{where}")
     try:
         seed = int(text)
     except ValueError:
@@ -127,6 +130,41 @@ class Session:
             return []
         return self.checkpoints.for_world(self.world, kind)
 
+    def native_checkpoint(self, kind: str) -> Path | None:
+        """The best checkpoint of this kind trained on the current world, or None. Only these
+        are chosen by default: a mePFRNN's size is world-independent, its knowledge is not (a
+        world10 checkpoint on an unseen map can do worse than guessing the free-space mean)."""
+        world = self.world
+        for choice in self.checkpoint_choices(kind):
+            if world is not None and choice.world_name == world.name:
+                return choice.path
+        return None
+
+    def checkpoint_world(self, kind: str) -> str | None:
+        """The world the slot's chosen checkpoint was trained on, when that is not the current
+        world (None for a native checkpoint, a classical slot or no checkpoint)."""
+        slot = self.slots.get(kind)
+        if slot is None or slot.checkpoint is None or self.world is None:
+            return None
+        for choice in self.checkpoint_choices(kind):
+            if choice.path == slot.checkpoint:
+                other = choice.world_name and choice.world_name != self.world.name
+                return choice.world_name if other else None
+        return None
+
+    def checkpoint_source(self, kind: str) -> str:
+        """What a neural slot runs, for the numbers table: the checkpoint's folder relative to
+        the catalog root (and the world it was trained on when that is not this one)."""
+        slot = self.slots.get(kind)
+        if slot is None or slot.classical or slot.checkpoint is None:
+            return ""
+        try:
+            where = str(slot.checkpoint.relative_to(self.checkpoints.root))
+        except ValueError:
+            where = slot.checkpoint.name
+        other = self.checkpoint_world(kind)
+        return f"{where} (trained on {other})" if other else where
+
     @property
     def complete(self) -> bool:
         """True when every enabled filter's whole history is recorded."""
@@ -156,6 +194,7 @@ class Session:
                         error=track.error(t),
                         mse=track.running_mse(t),
                         errors=track.errors(t),
+                        source=self.checkpoint_source(kind),
                     )
                 )
             if failed:
@@ -283,6 +322,11 @@ class Session:
             if enabled is not None:
                 new = new.with_(enabled=bool(enabled))
             if new.enabled and new.spec is None:
+                if self.checkpoint_choices(kind):
+                    raise MepfrnnError(
+                        f"no {title(kind)} checkpoint was trained on this world: choose one "
+                        "trained on another world in its menu, or train one in the Training tab"
+                    )
                 raise MepfrnnError(
                     f"no {title(kind)} checkpoint fits this world yet: train one in the "
                     "Training tab"
@@ -347,7 +391,7 @@ class Session:
                 choices = [c.path for c in self.checkpoint_choices(kind)]
                 if slot.checkpoint is not None and slot.checkpoint in choices:
                     continue
-                best = choices[0] if choices else None
+                best = self.native_checkpoint(kind)  # never a foreign one unasked
                 if best != slot.checkpoint:
                     self.slots[kind] = slot.with_(
                         checkpoint=best, enabled=slot.enabled and best is not None
@@ -362,15 +406,23 @@ class Session:
     # --- internals --------------------------------------------------------------------------
 
     def _fit_checkpoints_to_world(self) -> None:
+        """After a world switch every neural slot runs the new world's own best checkpoint; a
+        slot without one is switched off (a checkpoint of another world only on request)."""
+        assert self.world is not None
         for kind, slot in list(self.slots.items()):
             if slot.classical:
                 continue
-            choices = [c.path for c in self.checkpoint_choices(kind)]
-            keep = slot.checkpoint if slot.checkpoint in choices else None
-            chosen = keep or (choices[0] if choices else None)
+            chosen = self.native_checkpoint(kind)
             enabled = slot.enabled and chosen is not None
             if slot.enabled and not enabled:
-                self._problem(f"{title(kind)} switched off: no checkpoint fits this world")
+                if self.checkpoint_choices(kind):
+                    self._problem(
+                        f"{title(kind)} switched off: no checkpoint was trained on "
+                        f"'{self.world.name}' (one trained on another world can be chosen in "
+                        "its menu)"
+                    )
+                else:
+                    self._problem(f"{title(kind)} switched off: no checkpoint fits this world")
             self.slots[kind] = slot.with_(checkpoint=chosen, enabled=enabled)
 
     def _rebuild_all(self) -> None:

@@ -25,7 +25,6 @@ import viser
 import viser.uplot as uplot
 
 from mepfrnn.filters.base import Color
-from mepfrnn.kinds import title
 from mepfrnn.lab.geometry import ARROW_FACES, ARROW_VERTICES, yaw_wxyz
 from mepfrnn.lab.history import FilterTrack, Trajectory
 from mepfrnn.lab.panels import Panel, register_panel
@@ -231,9 +230,7 @@ class SymmetryPanel(Panel):
 
     def on_slots(self) -> None:
         tracks = self.ctx.session.tracks
-        self._mode_kinds = {
-            title(kind): kind for kind, t in tracks.items() if t.particles is not None
-        }
+        self._mode_kinds = {t.label: kind for kind, t in tracks.items() if t.particles is not None}
         options = (ALL_FILTERS, *self._mode_kinds) if self._mode_kinds else (NO_PARTICLE_FILTER,)
         if tuple(self.mode_filter.options) != options:
             self._syncing = True  # a frame follows: no redraw from the menu's echo
@@ -347,7 +344,7 @@ class SymmetryPanel(Panel):
                 self._recolored.add(f.slot)
             for rank, mode in enumerate(modes.summary()[:MAX_LABELS]):
                 if mode.mass >= MIN_LABEL_MASS:
-                    text = f"{title(f.slot)} {rank + 1}: {mode.mass:.0%}"
+                    text = f"{f.name} {rank + 1}: {mode.mass:.0%}"
                     wanted[f"{f.slot}/{rank}"] = (text, (mode.x, mode.y, z))
         gone = [k for k in self._labels if k not in wanted]
         for key in gone:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import viser
@@ -85,6 +86,7 @@ class Tab(SessionListener):
             self.guarded(lambda: self.session.set_world(lab.default_world()))
             self.controls.sync()
             self._notify_bad_worlds()
+            self._notify_bad_checkpoints(lab.checkpoints.errors())
 
     def panel_context(self) -> PanelContext:
         """The narrow view of this tab that its panels get."""
@@ -191,6 +193,11 @@ class Tab(SessionListener):
         for error in self.lab.worlds.errors().values():
             self.notify("World file skipped", error)
 
+    def _notify_bad_checkpoints(self, errors: dict[Path, str]) -> None:
+        """Checkpoints whose weights do not load: listed nowhere, announced once."""
+        for error in errors.values():
+            self.notify("Checkpoint skipped", error)
+
     # --- shared events from the server (any thread) -----------------------------------------
 
     def worlds_changed(self, new_errors: dict[str, str]) -> None:
@@ -200,10 +207,11 @@ class Tab(SessionListener):
             for error in new_errors.values():
                 self.notify("World file skipped", error)
 
-    def checkpoints_changed(self) -> None:
+    def checkpoints_changed(self, new_errors: dict[Path, str] | None = None) -> None:
         with self.session.lock:
             self.guarded(self.session.refresh_checkpoints)
             self.training.show_jobs()
+            self._notify_bad_checkpoints(new_errors or {})
 
     def jobs_changed(self, finished: list[TrainingJob]) -> None:
         with self.session.lock:
@@ -215,5 +223,6 @@ class Tab(SessionListener):
         """The browser tab went away: stop the clock and the panels."""
         self._closed = True
         self.player.close()
+        self.controls.settler.close()
         for panel in self.panels:
             self._panel_call(panel.close)

@@ -24,6 +24,7 @@ from pathlib import Path
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from mepfrnn.errors import MepfrnnError, describe_validation_error
+from mepfrnn.kinds import title
 from mepfrnn.lab.text import counted
 from mepfrnn.train import EpochMetrics
 
@@ -86,7 +87,7 @@ class TrainingJob:
 
     @property
     def label(self) -> str:
-        return f"#{self.id} {self.request.model} on {self.request.world}"
+        return f"#{self.id} {title(self.request.model)} on {self.request.world}"
 
     @property
     def budget(self) -> str:

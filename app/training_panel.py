@@ -43,16 +43,24 @@ class TrainingPanel:
         kinds = neural_kinds()
         with gui.add_folder("New job"):
             self.world = gui.add_dropdown("World", tuple(ctx.catalogs.worlds.names()) or ("-",))
+            # The menu shows the models' names (mePFRNN), the request carries the kind.
+            self._model_kinds = {title(k): k for k in kinds}
             self.model = gui.add_dropdown(
-                "Model", tuple(kinds) or ("-",), hint=", ".join(title(k) for k in kinds)
+                "Model", tuple(self._model_kinds) or ("-",), hint="The model to train"
             )
             self.budget = gui.add_dropdown("Budget", ("epochs", "minutes"))
-            self.epochs = gui.add_number("Epochs", 5, min=1, max=100_000, step=1)
-            self.minutes = gui.add_number(
-                "Minutes", 2.0, min=0.1, max=10_080.0, step=0.5, visible=False
+            # Text fields: a number field rounds and clamps in the browser (epochs 0 became 1
+            # and started a job); here a nonsense value is refused with the reason.
+            self.epochs = gui.add_text("Epochs", "5", hint="A whole number, 1..100000")
+            self.minutes = gui.add_text(
+                "Minutes", "2", visible=False, hint="Training time, 0.1..10080 minutes"
             )
-            self.train_size = gui.add_number("Train trajectories", 1000, min=1, step=100)
-            self.val_size = gui.add_number("Val trajectories", 200, min=1, step=50)
+            self.train_size = gui.add_text("Train trajectories", "1000", hint="A whole number")
+            self.val_size = gui.add_text("Val trajectories", "200", hint="A whole number")
+            self._good = {
+                id(field): field.value
+                for field in (self.epochs, self.minutes, self.train_size, self.val_size)
+            }
             self.start = gui.add_button("Train", icon=viser.Icon.BARBELL)
         self.follow_folder = gui.add_folder("Job")
         with self.follow_folder:
@@ -92,6 +100,29 @@ class TrainingPanel:
         epochs = self.budget.value == "epochs"
         self.epochs.visible, self.minutes.visible = epochs, not epochs
 
+    def _read(
+        self, field: viser.GuiTextHandle, label: str, low: float, high: float, whole: bool
+    ) -> float:
+        """One field's number, or a refusal that says why (the field shows its last good
+        value again)."""
+        text = str(field.value).strip()
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        problem = None
+        if not math.isfinite(value):
+            problem = f"{label} must be a number, not '{text}'"
+        elif whole and value != int(value):
+            problem = f"{label} must be a whole number, not {text}"
+        elif not low <= value <= high:
+            problem = f"{label} must be between {low:g} and {high:g}, not {text}"
+        if problem is not None:
+            field.value = self._good[id(field)]
+            raise MepfrnnError(problem)
+        self._good[id(field)] = field.value
+        return value
+
     def request(self) -> TrainRequest:
         """The form as a validated request (nonsense values raise one clear line)."""
         name = self.world.value
@@ -100,34 +131,24 @@ class TrainingPanel:
             path = self.ctx.catalogs.worlds.path(name)
         except MepfrnnError as error:
             raise MepfrnnError(f"cannot train on '{name}': {error}") from None
-        for label, value in (
-            ("Epochs", self.epochs.value),
-            ("Minutes", self.minutes.value),
-            ("Train trajectories", self.train_size.value),
-            ("Val trajectories", self.val_size.value),
-        ):
-            if not (isinstance(value, (int, float)) and math.isfinite(value)):
-                raise MepfrnnError(f"{label} must be a number")
-        for label, value in (
-            ("Epochs", self.epochs.value),
-            ("Train trajectories", self.train_size.value),
-            ("Val trajectories", self.val_size.value),
-        ):
-            if value != int(value) or value < 1:
-                raise MepfrnnError(f"{label} must be a whole number of at least 1, not {value}")
         by_epochs = self.budget.value == "epochs"
-        if not by_epochs and self.minutes.value <= 0:
-            raise MepfrnnError(f"Minutes must be positive, not {self.minutes.value}")
-        if self.model.value not in neural_kinds():
+        if by_epochs:
+            epochs, minutes = int(self._read(self.epochs, "Epochs", 1, 100_000, True)), None
+        else:
+            epochs, minutes = None, self._read(self.minutes, "Minutes", 0.1, 10_080.0, False)
+        train = int(self._read(self.train_size, "Train trajectories", 1, 1_000_000, True))
+        val = int(self._read(self.val_size, "Val trajectories", 1, 1_000_000, True))
+        model = self._model_kinds.get(self.model.value, self.model.value)
+        if model not in neural_kinds():
             raise MepfrnnError(f"unknown model '{self.model.value}'")
         return TrainRequest.parse(
             world=name,
             world_path=path,
-            model=self.model.value,
-            epochs=int(self.epochs.value) if by_epochs else None,
-            minutes=None if by_epochs else float(self.minutes.value),
-            train_size=int(self.train_size.value),
-            val_size=int(self.val_size.value),
+            model=model,
+            epochs=epochs,
+            minutes=minutes,
+            train_size=train,
+            val_size=val,
         )
 
     def _start(self) -> None:

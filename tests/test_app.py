@@ -20,7 +20,7 @@ from lab_client import HeadlessClient, untrained_checkpoint, wait_for
 from viser import GuiEvent, UploadedFile
 from viser._scene_handles import SceneClickEvent
 
-from mepfrnn.lab.controls import BACK, FORWARD, NO_CHECKPOINT
+from mepfrnn.lab.controls import BACK, FORWARD, NO_CHECKPOINT, NO_NATIVE
 from mepfrnn.lab.panels import _PANELS, Panel
 from mepfrnn.lab.server import Lab, LabConfig
 from mepfrnn.lab.session import Frame
@@ -224,8 +224,13 @@ def test_switching_worlds_clears_the_old_one(browser: Browser) -> None:
     assert "pfrnn" not in tab.session.tracks and "/filters/pfrnn/cloud" not in names(tab)
     assert controls.slots["pfrnn"].checkpoint.value == NO_CHECKPOINT
     assert not controls.slots["pfrnn"].toggle.value
-    assert "mepfrnn" in tab.session.tracks
     assert any("PFRNN switched off" in n.body for n in tab.notices), tab.notices
+    # The mePFRNN fits any map but was trained on world10: off until chosen explicitly.
+    assert "mepfrnn" not in tab.session.tracks
+    assert any("mePFRNN switched off" in n.body for n in tab.notices), tab.notices
+    menu = controls.slots["mepfrnn"].checkpoint
+    assert menu.value == NO_NATIVE and menu.options[0] == NO_NATIVE
+    assert all("trained on world10" in label for label in menu.options[1:])
     # Everything shown is in the new world.
     truth = node(tab, "/truth/pose").position
     assert 0 <= truth[0] <= 27 and 0 <= truth[1] <= 27
@@ -386,7 +391,7 @@ def test_a_training_job_runs_and_its_checkpoint_shows_up(lab: Lab, browser: Brow
     tab, panel = browser.tab, browser.tab.training
     other = open_tab(lab)
     try:
-        panel.model.value = "mepfrnn"
+        panel.model.value = "mePFRNN"
         panel.world.value = "world10"
         panel.epochs.value = 1
         panel.train_size.value = 16
@@ -419,7 +424,7 @@ def test_a_training_job_runs_and_its_checkpoint_shows_up(lab: Lab, browser: Brow
 
 def test_a_running_job_can_be_cancelled(lab: Lab, browser: Browser) -> None:
     panel = browser.tab.training
-    panel.model.value = "mepfrnn"
+    panel.model.value = "mePFRNN"
     panel.budget.value = "minutes"
     panel.minutes.value = 10.0
     panel.train_size.value = 16

@@ -153,7 +153,7 @@ def test_colour_by_mode_recolours_the_clouds_and_labels_the_masses(browser: Brow
     np.testing.assert_array_equal(colours, mode_colors(modes.assignment.numpy()))
     assert len(np.unique(colours, axis=0)) >= 2
     label = node(tab, "/ext/symmetrypanel/modes/pf/0")
-    assert label.text == f"PF 1: {modes.summary()[0].mass:.0%}"
+    assert label.text == f"PF (200) 1: {modes.summary()[0].mass:.0%}"
     assert "/ext/symmetrypanel/modes/mkf/0" in names(tab)  # "all particle filters"
     # Stepping recolours with the new modes.
     tab.controls.time.value = 40
@@ -163,7 +163,7 @@ def test_colour_by_mode_recolours_the_clouds_and_labels_the_masses(browser: Brow
         node(tab, "/filters/pf/cloud").batched_colors, mode_colors(modes.assignment.numpy())
     )
     # Only the PF: the MKF gets its own colour back and loses its labels.
-    panel.mode_filter.value = "PF"
+    panel.mode_filter.value = "PF (200)"
     mkf = np.asarray(node(tab, "/filters/mkf/cloud").batched_colors).reshape(-1, 3)
     assert (mkf == np.array(tab.session.tracks["mkf"].color)).all()
     assert not any(n.startswith("/ext/symmetrypanel/modes/mkf/") for n in names(tab))
@@ -284,7 +284,7 @@ def test_a_failure_search_lists_failures_and_loads_one_at_its_commit_step(
 ) -> None:
     tab, panel = flipped.tab, failures_panel(flipped)
     assert "flippf" in tab.session.tracks
-    panel.filter.value = "flippf"
+    panel.filter.value = "flippf (100)"
     panel.count.value = 12
     panel.seed.value = "3"
     panel.run.value = True
@@ -334,18 +334,27 @@ def test_a_failure_search_lists_failures_and_loads_one_at_its_commit_step(
 
 def test_a_search_can_be_cancelled_and_nonsense_is_refused(flipped: Browser) -> None:
     tab, panel = flipped.tab, failures_panel(flipped)
-    for bad in (-3, 0, 10**6):
+    good = panel.count.value
+    # Refused as typed (the field is text: the browser never rounds 2.5 or clamps 6000),
+    # the reason shown, and the last good value back in the field.
+    for bad in ("-3", "0", "2.5", "6000", "abc", "", str(10**6)):
         panel.count.value = bad
         panel.run.value = True
         assert "number of trajectories" in last_notice(tab), bad
-        assert not panel.running
+        assert bad in last_notice(tab), bad
+        assert not panel.running and panel.job is None
+        assert panel.count.value == good
     panel.count.value = 20
     panel.seed.value = "abc"
     panel.run.value = True
     assert "seed" in last_notice(tab) and not panel.running
+    assert panel.seed.value == "0"
+    panel.seed.value = ""
+    panel.run.value = True  # this tab has no Random button: the message does not name one
+    assert "seed is empty" in last_notice(tab) and "Random" not in last_notice(tab)
     panel.seed.value = "0"
     panel.count.value = 4000
-    panel.filter.value = "flippf"
+    panel.filter.value = "flippf (100)"
     panel.run.value = True
     job = panel.job
     assert job is not None and panel.running and not panel.cancel.disabled

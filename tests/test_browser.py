@@ -8,6 +8,7 @@ when Chromium still cannot be found afterwards.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import re
@@ -142,3 +143,142 @@ def _close_notifications(page) -> None:  # type: ignore[no-untyped-def]
             button.click(timeout=1000)
         except Exception:
             pass
+
+
+# --- issue 12: what a new user met ------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def open_page(chromium: Path, lab: Lab, profile: Path, width: int = 1400, height: int = 860):  # type: ignore[no-untyped-def]
+    """A fresh headless Chromium page on the lab, its console messages collected, and the
+    lab's tab for it (once it has drawn its first step)."""
+    sync_api = pytest.importorskip("playwright.sync_api")
+    before = set(lab.tabs)
+    with sync_api.sync_playwright() as playwright:
+        context = playwright.chromium.launch_persistent_context(
+            str(profile),
+            executable_path=str(chromium),
+            headless=True,
+            args=ARGS,
+            viewport={"width": width, "height": height},
+        )
+        try:
+            page = context.new_page()
+            console: list[tuple[str, str]] = []
+            page.on("console", lambda message: console.append((message.type, message.text)))
+            page.goto(f"http://127.0.0.1:{lab.port}/", timeout=60_000)
+            page.wait_for_selector("canvas", timeout=60_000)
+            assert wait_for(lambda: set(lab.tabs) - before, timeout=60), "never connected"
+            tab = lab.tabs[(set(lab.tabs) - before).pop()]
+            assert wait_for(lambda: tab.frames_drawn > 0, timeout=30)
+            page.get_by_text("Live numbers").first.wait_for(timeout=30_000)
+            yield page, tab, console
+        finally:
+            context.close()
+
+
+def number_box(page, label: str):  # type: ignore[no-untyped-def]
+    """The number input of a viser slider or number field, found by its label."""
+    return page.locator(
+        f"xpath=//label[normalize-space()='{label}']/../../.."
+        "//input[contains(@class,'mantine-NumberInput-input')]"
+    ).first
+
+
+def text_box(page, label: str):  # type: ignore[no-untyped-def]
+    return page.locator(f"xpath=//label[normalize-space()='{label}']/../../..//input").first
+
+
+def choose(page, label: str, option: str) -> None:  # type: ignore[no-untyped-def]
+    """Pick an option of a viser dropdown (a Mantine select) as a user does."""
+    page.locator(f"xpath=//label[normalize-space()='{label}']/../../..//input").first.click()
+    page.get_by_role("option", name=option, exact=True).first.click()
+
+
+def notifications(page) -> str:  # type: ignore[no-untyped-def]
+    return " | ".join(page.locator(".mantine-Notification-root").all_inner_texts())
+
+
+@pytest.fixture(scope="module")
+def ckpt_lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
+    """A lab with mePFRNN checkpoints trained on world10 and on world18 (untrained weights)."""
+    from lab_client import untrained_checkpoint
+
+    from mepfrnn.world import get_world
+
+    root = tmp_path_factory.mktemp("browser-ckpt-lab")
+    for name in ("world10", "world18"):
+        untrained_checkpoint(root / "checkpoints" / name / "mepfrnn", "mepfrnn", get_world(name))
+    lab = Lab(
+        LabConfig(
+            port=0,
+            checkpoints_dir=root / "checkpoints",
+            logs_dir=root / "logs",
+            data_dir=root / "data",
+            default_world="world10",
+        )
+    )
+    yield lab
+    lab.stop()
+
+
+def test_a_world_switch_shows_the_new_worlds_checkpoint(
+    chromium: Path, ckpt_lab: Lab, tmp_path: Path
+) -> None:
+    with open_page(chromium, ckpt_lab, tmp_path / "profile") as (page, tab, _):
+        ckpt = text_box(page, "mePFRNN ckpt")
+        assert ckpt.input_value().startswith("world10/mepfrnn")
+        page.wait_for_function("() => document.body.innerText.includes('world10/mepfrnn')")
+        choose(page, "World", "world18")
+        assert wait_for(lambda: tab.session.world.name == "world18", timeout=10)
+        page.wait_for_function(
+            "() => document.body.innerText.includes('world18/mepfrnn')", timeout=10_000
+        )
+        assert ckpt.input_value().startswith("world18/mepfrnn")
+        assert tab.session.slots["mepfrnn"].checkpoint.parent.name == "world18"
+        # No checkpoint of its own: the filter is off and the menu says so.
+        choose(page, "World", "world27")
+        assert wait_for(lambda: tab.session.world.name == "world27", timeout=10)
+        page.wait_for_function(
+            "() => document.body.innerText.includes('switched off')", timeout=10_000
+        )
+        assert wait_for(lambda: ckpt.input_value() == "(none trained on this world)", timeout=5)
+        assert "mepfrnn" not in tab.session.tracks
+
+
+def test_typed_values_apply_on_commit_and_refusals_restore(
+    chromium: Path, lab: Lab, tmp_path: Path
+) -> None:
+    with open_page(chromium, lab, tmp_path / "profile") as (page, tab, _):
+        tab.player.prefetch = False
+        rebuilt: list[int] = []
+        original = tab.session._rebuild
+
+        def counting(kind: str) -> None:
+            if kind == "pf":
+                rebuilt.append(tab.session.slots["pf"].particles)
+            original(kind)
+
+        tab.session._rebuild = counting  # type: ignore[method-assign]
+        notices = len(tab.notices)
+        box = number_box(page, "PF particles")
+        box.click()
+        box.press("Control+a")
+        box.press("Backspace")
+        box.type("2000", delay=120)  # one update per keystroke: 2, 20, 200, 2000
+        assert wait_for(lambda: tab.session.slots["pf"].particles == 2000, timeout=10)
+        time.sleep(1.0)
+        assert rebuilt == [2000], rebuilt
+        assert tab.notices[notices:] == [], tab.notices[notices:]
+        assert "outside" not in notifications(page)
+        # A speed of 0 is refused, and the field shows the last good speed again.
+        speed = number_box(page, "Speed (steps/s)")
+        good = tab.player.speed
+        speed.click()
+        speed.press("Control+a")
+        speed.type("0", delay=50)
+        page.wait_for_function(
+            "() => document.body.innerText.includes('playback speed must be')", timeout=10_000
+        )
+        assert tab.player.speed == good
+        assert wait_for(lambda: speed.input_value() == f"{good:g}", timeout=5), speed.input_value()

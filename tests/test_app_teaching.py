@@ -1,0 +1,232 @@
+"""Issue 12 in-process (like tests/test_app.py): the bugs a new user hit (checkpoints per world,
+broken checkpoints, refused uploads, values applied on commit) and the teaching features."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from lab_client import untrained_checkpoint, wait_for
+from test_app import Browser, last_notice, open_tab, upload
+from viser import GuiEvent
+
+from mepfrnn.lab.catalog import CheckpointCatalog, WorldCatalog
+from mepfrnn.lab.controls import NO_NATIVE, SETTLE_S
+from mepfrnn.lab.server import Lab, LabConfig
+from mepfrnn.lab.session import Session
+from mepfrnn.world import WORLDS_DIR, get_world
+
+
+def _checkpoint(root: Path, name: str, world: str, mse: float) -> Path:
+    directory = untrained_checkpoint(root / name, "mepfrnn", get_world(world))
+    manifest = json.loads((directory / "manifest.json").read_text())
+    manifest["best"]["val_mse_c"] = mse
+    (directory / "manifest.json").write_text(json.dumps(manifest))
+    return directory
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
+    """mePFRNN checkpoints for world10 and world18, and a broken one for world18 whose
+    manifest is valid (and best: it would be preselected if listed) but whose weights are not."""
+    root = tmp_path_factory.mktemp("lab-teaching")
+    shutil.copytree(WORLDS_DIR, root / "worlds")
+    checkpoints = root / "checkpoints"
+    _checkpoint(checkpoints, "w10", "world10", 3.0)
+    _checkpoint(checkpoints, "w18", "world18", 5.0)
+    broken = _checkpoint(checkpoints, "w18-broken", "world18", 0.1)
+    (broken / "weights.pt").write_bytes(b"not a torch file")
+    lab = Lab(
+        LabConfig(
+            port=0,
+            worlds_dir=root / "worlds",
+            checkpoints_dir=checkpoints,
+            logs_dir=root / "logs",
+            data_dir=root / "data",
+            default_world="world10",
+            poll_interval=0.2,
+        )
+    )
+    yield lab
+    lab.stop()
+
+
+@pytest.fixture
+def browser(lab: Lab) -> Iterator[Browser]:
+    b = open_tab(lab)
+    b.tab.player.prefetch = False
+    yield b
+    b.client.close()
+    wait_for(lambda: b.tab.client.client_id not in lab.tabs)
+
+
+def type_into(browser: Browser, handle, values: list[object]) -> None:  # type: ignore[no-untyped-def]
+    """What a browser sends while someone types: one update per keystroke, from the client."""
+    tab = browser.tab
+    for value in values:
+        handle._impl.value = value
+        for callback in handle._impl.update_cb:
+            callback(GuiEvent(client=tab.client, client_id=tab.client.client_id, target=handle))
+        time.sleep(0.05)
+
+
+# --- bugs -------------------------------------------------------------------------------------
+
+
+def test_a_world_switch_runs_the_new_worlds_own_checkpoint(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    s = tab.session
+    assert s.slots["mepfrnn"].enabled and s.slots["mepfrnn"].checkpoint.name == "w10"
+    assert "w10" in controls.numbers.content  # the table says which checkpoint runs
+    controls.world.value = "world18"
+    assert s.slots["mepfrnn"].checkpoint.name == "w18", s.slots["mepfrnn"]
+    assert "mepfrnn" in s.tracks and s.tracks["mepfrnn"].spec.endswith("w18")
+    menu = controls.slots["mepfrnn"].checkpoint
+    assert menu.value.startswith("w18 ") and menu.options[0] == menu.value
+    assert "w18" in controls.numbers.content and "w10" not in controls.numbers.content
+    # world27 has no checkpoint of its own: off, and the others are offered labelled.
+    controls.world.value = "world27"
+    assert "mepfrnn" not in s.tracks and not controls.slots["mepfrnn"].toggle.value
+    assert menu.value == NO_NATIVE
+    assert [o.split(" ")[0] for o in menu.options[1:]] == ["w10", "w18"]  # best MSE_c first
+    assert "trained on world10" in menu.options[1] and "trained on world18" in menu.options[2]
+    controls.slots["mepfrnn"].toggle.value = True  # no checkpoint chosen: refused, says why
+    assert "trained on this world" in last_notice(tab) and "mepfrnn" not in s.tracks
+    menu.value = menu.options[1]  # an explicit choice of another world's checkpoint ...
+    assert "Checkpoint of another world" in tab.notices[-1].title
+    assert "world10" in tab.notices[-1].body
+    controls.slots["mepfrnn"].toggle.value = True
+    assert "mepfrnn" in s.tracks
+    assert "w10 (trained on world10)" in controls.numbers.content
+
+
+def test_new_tabs_enable_only_checkpoints_of_their_world(lab: Lab) -> None:
+    for world, expected in (("world10", "w10"), ("world18", "w18"), ("world27", None)):
+        session = Session(lab.worlds, lab.checkpoints)
+        session.set_world(world)
+        slot = session.slots["mepfrnn"]
+        assert (slot.checkpoint.name if slot.checkpoint else None) == expected, world
+        assert slot.enabled == (expected is not None)
+        # A world-specific model of another world is never offered; mePFRNNs are.
+        offered = [c.path.name for c in session.checkpoint_choices("mepfrnn")]
+        assert "w18-broken" not in offered and set(offered) == {"w10", "w18"}
+
+
+def test_a_checkpoint_with_broken_weights_is_listed_nowhere_and_announced(
+    lab: Lab, browser: Browser, tmp_path: Path
+) -> None:
+    errors = lab.checkpoints.errors()
+    assert [p.name for p in errors] == ["w18-broken"]
+    announced = [n for n in browser.tab.notices if n.title == "Checkpoint skipped"]
+    assert len(announced) == 1 and "w18-broken" in announced[0].body
+    for world in ("world10", "world18", "world27"):
+        listed = [c.path.name for c in lab.checkpoints.for_world(get_world(world))]
+        assert "w18-broken" not in listed
+    # A checkpoint that breaks later is dropped at the next scan; mended, it is back.
+    catalog_root = tmp_path / "ckpt"
+    good = _checkpoint(catalog_root, "good", "world10", 1.0)
+    catalog = CheckpointCatalog(catalog_root)
+    assert [c.path.name for c in catalog.for_world(get_world("world10"))] == ["good"]
+    weights = (good / "weights.pt").read_bytes()
+    (good / "weights.pt").write_bytes(weights[: len(weights) // 2])
+    assert catalog.rescan()
+    assert catalog.for_world(get_world("world10")) == [] and list(catalog.errors()) == [good]
+    (good / "weights.pt").write_bytes(weights)
+    assert catalog.rescan() and catalog.errors() == {}
+    assert [c.path.name for c in catalog.for_world(get_world("world10"))] == ["good"]
+
+
+def test_an_uploaded_world_the_filters_refuse_is_not_saved(lab: Lab, browser: Browser) -> None:
+    tab = browser.tab
+    world = get_world("world10").model_copy(
+        update={"name": "twobeacons", "beacons": [(1.5, 1.5), (8.5, 8.5)]}
+    )
+    upload(tab, "twobeacons.json", world.to_json().encode())
+    assert "fewer than the 5 nearest" in last_notice(tab)
+    assert not (lab.worlds.directory / "twobeacons.json").exists()
+    assert "twobeacons" not in tab.controls.world.options
+    # Dropped into the folder instead: reported, never offered.
+    catalog = WorldCatalog(lab.worlds.directory, min_beacons=5)
+    (lab.worlds.directory / "twobeacons.json").write_text(world.to_json())
+    try:
+        catalog.rescan()
+        assert "twobeacons" not in catalog.names()
+        assert "fewer than the 5" in catalog.errors()["twobeacons.json"]
+    finally:
+        (lab.worlds.directory / "twobeacons.json").unlink()
+
+
+def test_typed_numbers_are_applied_once_on_commit(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    rebuilt: list[int] = []
+    original = tab.session._rebuild
+
+    def counting(kind: str) -> None:
+        if kind == "pf":
+            rebuilt.append(tab.session.slots["pf"].particles)
+        original(kind)
+
+    tab.session._rebuild = counting  # type: ignore[method-assign]
+    notices = len(tab.notices)
+    type_into(browser, controls.slots["pf"].particles, [2, 20, 200, 2000])
+    assert tab.session.slots["pf"].particles == 200  # nothing applied while typing
+    assert wait_for(lambda: tab.session.slots["pf"].particles == 2000, timeout=SETTLE_S + 3)
+    assert not controls.settler.pending
+    assert rebuilt == [2000], rebuilt  # one rebuild, for the committed value only
+    assert len(tab.notices) == notices, tab.notices[notices:]  # no "2 is outside 10..2000"
+    assert len(tab.session.tracks["pf"].filter.particles()[0]) == 2000
+
+
+def test_a_refused_speed_keeps_and_shows_the_last_good_one(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    controls.speed.value = 12.0
+    assert tab.player.speed == 12.0
+    type_into(browser, controls.speed, [0.0])
+    assert wait_for(lambda: not controls.settler.pending, timeout=SETTLE_S + 3)
+    assert wait_for(lambda: "speed" in last_notice(tab), timeout=2)
+    assert tab.player.speed == 12.0 and controls.speed.value == 12.0
+
+
+def test_training_numbers_are_refused_as_typed(lab: Lab, browser: Browser) -> None:
+    tab, panel = browser.tab, browser.tab.training
+    jobs = len(lab.jobs.jobs())
+    for field, bad, words in (
+        (panel.epochs, "0", "Epochs must be between 1"),
+        (panel.epochs, "2.5", "Epochs must be a whole number"),
+        (panel.epochs, "many", "Epochs must be a number"),
+        (panel.train_size, "-4", "Train trajectories must be between 1"),
+    ):
+        good = field.value
+        field.value = bad
+        panel.start.value = True
+        assert words in last_notice(tab), (bad, last_notice(tab))
+        assert field.value == good  # the last good value is back in the field
+    assert len(lab.jobs.jobs()) == jobs  # no job started
+    assert panel.model.options[0] == "mePFRNN"  # the model's name, not its kind
+
+
+def test_names_are_one_form_everywhere(browser: Browser) -> None:
+    tab = browser.tab
+    failures = next(p for p in tab.panels if type(p).__name__ == "FailuresPanel")
+    assert "PF (200)" in failures.filter.options
+    assert "PF (200)" in tab.controls.numbers.content
+    from mepfrnn.lab.training import TrainingJob, TrainRequest
+
+    request = TrainRequest.parse(
+        world="world10", model="mepfrnn", epochs=1, train_size=4, val_size=4
+    )
+    job = TrainingJob(
+        id=7,
+        request=request,
+        out_dir=Path("x"),
+        stdout_path=Path("y"),
+        stderr_path=Path("z"),
+        process=None,
+    )
+    assert job.label == "#7 mePFRNN on world10" and job.budget == "1 epoch"
+    assert np.isfinite(tab.session.tracks["pf"].error(1))
