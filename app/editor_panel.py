@@ -98,9 +98,10 @@ class Analysis:
 
 
 def ambiguity_rgba(cells: np.ndarray, scale: int) -> np.ndarray:
-    """An RGBA image (top row first) of a look-alike area map (H, W), ``scale`` pixels a cell:
+    """An RGBA image of a look-alike area map (H, W), rows from the bottom (viser puts an
+    image's first row at the plane's -y edge), ``scale`` pixels a cell:
     clear where a place is unique or blocked, pale yellow to red as the area grows."""
-    area = np.nan_to_num(cells[::-1], nan=0.0)
+    area = np.nan_to_num(cells, nan=0.0)
     t = np.clip(np.log2(1.0 + area) / 4.0, 0.0, 1.0)[..., None]
     rgb = (MAP_LOW + t * (MAP_HIGH - MAP_LOW)).astype(np.uint8)
     alpha = np.where(area > 0, 200, 0).astype(np.uint8)[..., None]
@@ -138,10 +139,11 @@ class EditorPanel(Panel):
         self._wake = threading.Condition(self.lock)
         self._busy = False
         self._syncing = False
+        self._saved_version = -1
         self._last_key: tuple[Any, ...] | None = None
         self._amap_cache: dict[tuple[str, float], AmbiguityMap] = {}
         with gui.add_folder("Draft"):
-            self.draft_name = gui.add_text("Name", self.draft.name, hint="The world's (file) name")
+            self.draft_name = gui.add_text("World name", self.draft.name)
             self.width = gui.add_number("Width", DEFAULT_SIZE, min=2, max=200, step=1)
             self.height = gui.add_number("Height", DEFAULT_SIZE, min=2, max=200, step=1)
             self.new = gui.add_button("New empty grid", icon=viser.Icon.SQUARE_PLUS)
@@ -244,6 +246,9 @@ class EditorPanel(Panel):
             self._sync_scene()
             self._draw_analysis()
         self._refresh_sources()
+        if world.name in self.source.options:  # "Start from" offers the shown world
+            with self._quiet():
+                self.source.value = world.name
 
     def on_frame(self, frame: Frame) -> None:
         if self.ctx.catalogs.worlds.version != self._catalog_version:
@@ -436,6 +441,7 @@ class EditorPanel(Panel):
         self._refresh_sources()
         self.ctx.resync()
         self.saved.content = f"Saved **{html.escape(target.name)}** in the worlds folder."
+        self._saved_version = self.draft.version
         self.ctx.notify(
             "World saved",
             f"{target.name}: in every tab's World menu and in the Training tab.",
@@ -566,6 +572,8 @@ class EditorPanel(Panel):
                 f"{free} free cells",
             )
         self.problems.content = "<br/>".join(lines)
+        if draft.version != self._saved_version:
+            self.saved.content = ""
         self.save.disabled = self.try_it.disabled = any(p.level == "error" for p in problems)
 
     # --- internals: drawing -----------------------------------------------------------------
@@ -708,7 +716,7 @@ class EditorPanel(Panel):
         current = a.version == self.draft.version
         if a.amap is not None and self.show_map.value and current:
             cells = a.amap.cells
-            scale = max(1, min(8, 512 // max(cells.shape)))
+            scale = max(1, min(32, 1024 // max(cells.shape)))
             scene.add_image(
                 self.node("draft/ambiguity"),
                 ambiguity_rgba(cells, scale),
