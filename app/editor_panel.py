@@ -137,7 +137,6 @@ class EditorPanel(Panel):
         self._drag: dict[str, Any] | None = None
         self._inputs: queue.Queue[tuple[str, Any] | None] = queue.Queue()
         self._wake = threading.Condition(self.lock)
-        self._busy = False
         self._syncing = False
         self._saved_version = -1
         self._last_key: tuple[Any, ...] | None = None
@@ -473,8 +472,7 @@ class EditorPanel(Panel):
         while time.monotonic() < deadline:
             with self.lock:
                 idle = (
-                    self._inputs.empty()
-                    and not self._busy
+                    self._inputs.unfinished_tasks == 0
                     and self.analysis.done
                     and self.analysis.key == self._analysis_key()
                 )
@@ -771,11 +769,9 @@ class EditorPanel(Panel):
     def _input_loop(self) -> None:
         while not self._closed:
             item = self._inputs.get()
-            if item is None:
-                break
-            with self.lock:
-                self._busy = True
             try:
+                if item is None:
+                    break
                 kind, args = item
                 if kind == "click":
                     origin, direction, shift = args
@@ -790,8 +786,7 @@ class EditorPanel(Panel):
             except Exception:
                 log.exception("editor input failed")
             finally:
-                with self.lock:
-                    self._busy = False
+                self._inputs.task_done()
 
     # --- the background analysis ------------------------------------------------------------
 

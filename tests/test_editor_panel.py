@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import json
 import shutil
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -152,6 +153,8 @@ def test_clicks_and_drags_arrive_through_the_input_plane(tab: Tab) -> None:
 def test_save_refuses_to_overwrite_and_the_world_reaches_the_lab(lab: Lab, tab: Tab) -> None:
     panel = editor(tab)
     draw_ring(panel, "ring-saved")
+    other = HeadlessClient("127.0.0.1", lab.port)  # a second browser tab, open before saving
+    assert wait_for(lambda: len(lab.tabs) >= 2)
     path = panel.save_draft()
     assert path == lab.worlds.directory / "ring-saved.json" and path.is_file()
     saved = load_world(path)
@@ -159,6 +162,13 @@ def test_save_refuses_to_overwrite_and_the_world_reaches_the_lab(lab: Lab, tab: 
     assert "ring-saved" in lab.worlds.names()
     assert "ring-saved" in tab.controls.world.options
     assert "ring-saved" in panel.source.options
+    # Every other tab gets it too (the monitor sees the folder change), Training tab included.
+    try:
+        for each in list(lab.tabs.values()):
+            assert wait_for(lambda each=each: "ring-saved" in each.controls.world.options)
+            assert wait_for(lambda each=each: "ring-saved" in each.training.world.options)
+    finally:
+        other.close()
     # A second save with the same name is refused; with Overwrite it replaces the file.
     panel.click_tool.value = BEACONS
     panel.click(2.5, 2.5)
@@ -215,3 +225,23 @@ def test_import_and_export(tab: Tab, tmp_path: Path) -> None:
     panel.undo()  # back before the import
     assert panel.draft.name == "tiny-map"  # the name is not part of the history
     assert (panel.draft.width, panel.draft.height) != (4, 4) or len(panel.draft.beacons) != 5
+
+
+def test_a_100x100_draft_stays_responsive(tab: Tab) -> None:
+    panel = editor(tab)
+    panel.new_grid(100, 100)
+    panel.symmetry.value = "none"
+    panel.click_tool.value = BEACONS
+    rng = np.random.default_rng(1)
+    for x, y in rng.uniform(0.5, 99.5, (12, 2)):
+        panel.click(x, y)
+    panel.click_tool.value = WALLS
+    started = time.perf_counter()
+    for ix, iy in rng.integers(0, 100, (10, 2)):
+        panel.click(ix + 0.5, iy + 0.5)  # each edit: model, scene, validation at once
+    per_click = (time.perf_counter() - started) / 10
+    assert per_click < 0.5, per_click
+    assert panel.wait_idle(60)
+    assert "not searched above" in panel.group.content
+    assert "every 2 cells" in panel.map_info.content
+    assert panel.analysis.amap is not None and panel.analysis.amap.samples <= 2500
