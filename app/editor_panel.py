@@ -211,7 +211,7 @@ class EditorPanel(Panel):
         on(self.export, lambda e: self._export(self.export.value, e.client))
         on(self.show, lambda e: self.frame(e.client))
         on(self.history, lambda e: self.undo() if self.history.value == UNDO else self.redo())
-        on(self.symmetrize, lambda e: self._edit(self.draft.symmetrize))
+        on(self.symmetrize, lambda e: self._edit(lambda: self.draft.symmetrize()))
         on(self.apply, lambda e: self._edit(lambda: self.draft.transform(self.transform.value)))
         on(self.symmetry, lambda e: self.set_tool(self.symmetry.value), "on_update")
         on(self.draft_name, lambda e: self.rename(self.draft_name.value), "on_update")
@@ -410,7 +410,7 @@ class EditorPanel(Panel):
         """Show the draft in the Lab tab with its filters, without saving."""
         with self.lock:
             self._require_valid()
-            world = self.draft.to_world(name=f"{self.draft.name}.draft")
+            world = self.draft.to_world(name=f"{self.draft.name[:94]}.draft")
         self.ctx.player.pause()
         self.ctx.session.set_world(world)  # the session calls on_world back
         self.ctx.resync()
@@ -551,11 +551,11 @@ class EditorPanel(Panel):
         )
 
     def _changed(self, draw: bool = True) -> None:
-        """After any change (under the lock): redraw, validate now, analyse in the background."""
-        if draw:
-            self._sync_scene()
-        self._show_problems()
-        with self._wake:
+        """After any change: redraw, validate now, analyse in the background."""
+        with self._wake:  # the panel's lock
+            if draw:
+                self._sync_scene()
+            self._show_problems()
             self._wake.notify_all()
 
     def _show_problems(self) -> None:
