@@ -20,6 +20,7 @@ several regions a trajectory cannot leave), as the user edits.
 
 from __future__ import annotations
 
+import math
 import re
 import tempfile
 from collections.abc import Iterator
@@ -162,6 +163,7 @@ class WorldDraft:
             if (
                 isinstance(value, bool)
                 or not isinstance(value, (int, float))
+                or not math.isfinite(value)
                 or value != int(value)
             ):
                 raise MepfrnnError(f"the {label} must be a whole number of cells, not {value}")
@@ -175,6 +177,11 @@ class WorldDraft:
     @classmethod
     def from_world(cls, world: World) -> WorldDraft:
         """A draft copy of a world (its rectangles become cells)."""
+        if max(world.width, world.height) > MAX_SIZE:
+            raise MepfrnnError(
+                f"'{world.name}' is {world.width}x{world.height}: the editor takes maps of up "
+                f"to {MAX_SIZE} cells a side"
+            )
         beacons = np.asarray(world.beacons, dtype=np.float64).reshape(-1, 2)
         return cls(
             DraftState(world.blocked.copy(), beacons),

@@ -13,7 +13,7 @@ from mepfrnn.ambiguity import ambiguity_map, group_name, sample_stride
 from mepfrnn.editing import TOOLS, WorldDraft, free_regions, safe_name
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.symmetry import twin_poses, world_symmetries
-from mepfrnn.world import get_world, world_from_json
+from mepfrnn.world import World, get_world, world_from_json
 
 
 def blocked_cells(draft: WorldDraft) -> set[tuple[int, int]]:
@@ -195,6 +195,11 @@ def test_problems_appear_while_editing() -> None:
     assert "no free space" in full.problems()[0].message
     with pytest.raises(MepfrnnError, match="width"):
         WorldDraft.empty(1, 5)
+    with pytest.raises(MepfrnnError, match="whole number"):
+        WorldDraft.empty(float("nan"), 5)
+    huge = World(name="huge", width=300, height=10, beacons=[(1.0, 1.0)])
+    with pytest.raises(MepfrnnError, match="up to 200 cells"):
+        WorldDraft.from_world(huge)
 
 
 def test_free_regions_are_8_connected_and_vectorised() -> None:

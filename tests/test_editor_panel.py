@@ -16,7 +16,7 @@ from lab_client import HeadlessClient, wait_for
 from viser import UploadedFile
 from viser._scene_handles import SceneNodePointerEvent
 
-from mepfrnn.lab.editor_panel import BEACONS, DELETE, WALLS, EditorPanel
+from mepfrnn.lab.editor_panel import BEACONS, DELETE, WALLS, EditorPanel, ambiguity_rgba
 from mepfrnn.lab.server import Lab, LabConfig
 from mepfrnn.lab.tab import Tab
 from mepfrnn.symmetry import world_symmetries
@@ -245,3 +245,13 @@ def test_a_100x100_draft_stays_responsive(tab: Tab) -> None:
     assert "not searched above" in panel.group.content
     assert "every 2 cells" in panel.map_info.content
     assert panel.analysis.amap is not None and panel.analysis.amap.samples <= 2500
+
+
+def test_ambiguity_image_rows_start_at_the_bottom() -> None:
+    cells = np.full((3, 4), 0.0)
+    cells[0, 0] = 15.0  # bottom-left cell: very ambiguous
+    cells[2, 3] = np.nan  # top-right: a wall
+    image = ambiguity_rgba(cells, 2)
+    assert image.shape == (6, 8, 4)
+    assert image[0, 0, 3] > 0 and tuple(image[0, 0, :3]) == (189, 0, 38)  # red, opaque-ish
+    assert image[5, 7, 3] == 0 and image[0, 4, 3] == 0  # a wall and a unique place: clear
