@@ -25,6 +25,7 @@ import viser
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.kinds import title
 from mepfrnn.lab.filters import particle_range
+from mepfrnn.lab.legend import LegendFilter, legend_html
 from mepfrnn.lab.panels import PanelContext
 from mepfrnn.lab.playback import MAX_SPEED, MIN_SPEED
 from mepfrnn.lab.plots import ErrorPlot, css
@@ -34,6 +35,8 @@ from mepfrnn.world import World
 NO_CHECKPOINT = "(none fits this world: train one)"
 NO_NATIVE = "(none trained on this world)"
 BACK, FORWARD = "◀ Back", "Forward ▶"
+#: The Symmetry tab's twin ghosts (the legend lists them while they are drawn).
+TWINS_NODE = "/ext/symmetrypanel/twins"
 #: A typed value is applied once it has not changed for this long (seconds).
 SETTLE_S = 0.7
 
@@ -156,6 +159,10 @@ class LabControls:
             self.numbers = gui.add_html("")
             # The plot takes the slot above the table (order 10: before the default orders).
             self.plot = ErrorPlot(gui, self.numbers_tab, order=10.0, height=260)
+            with gui.add_folder("Legend"):
+                self.legend = gui.add_html("")
+        self._legend_key: tuple[object, ...] | None = None
+        self._legend_frame: Frame | None = None
         self.numbers_panel.dock_left()
         self.numbers_panel.set_width(330)
         self._wire()
@@ -286,6 +293,7 @@ class LabControls:
                 self.speed.value = self.ctx.player.speed
                 self.sync_slots()
                 self.sync_play(self.ctx.player.playing)
+                self.show_legend()
             finally:
                 self._syncing = False
 
@@ -337,6 +345,24 @@ class LabControls:
                 self._syncing = syncing
         self.numbers.content = numbers_html(frame)
         self.plot.update(frame)
+
+    def show_legend(self, frame: Frame | None = None) -> None:
+        """The legend for what is drawn now (rebuilt only when that changes): the frame's
+        filters, the twin ghosts while the Symmetry tab draws them, the measurement lines."""
+        frame = frame or self._legend_frame
+        if frame is None:
+            return
+        self._legend_frame = frame
+        filters = tuple(
+            LegendFilter(f.name, tuple(int(c) for c in f.color[:3]), f.particles is not None)
+            for f in frame.filters
+        )
+        twins = self.ctx.scene.get_handle_by_name(TWINS_NODE) is not None
+        measurement = self.ctx.view.measurement_shown
+        key = (filters, twins, measurement)
+        if key != self._legend_key:
+            self._legend_key = key
+            self.legend.content = legend_html(filters, twins=twins, measurement=measurement)
 
 
 def numbers_html(frame: Frame) -> str:

@@ -199,6 +199,7 @@ class SceneView:
 
     def __init__(self, scene: viser.SceneApi) -> None:
         self.scene = scene
+        self.measurement_shown = False  # the measurement lines are drawn (for the legend)
         self.world: World | None = None
         self.style = Style()
         self._filters: dict[str, _FilterNodes] = {}

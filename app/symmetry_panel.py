@@ -408,6 +408,7 @@ class SymmetryPanel(Panel):
         frame = session.frame()
         with self.ctx.atomic():
             self.on_frame(frame)
+            self.ctx.resync()  # the Lab tab's legend lists the ghosts while they are drawn
 
 
 def _twin_text(names: list[str], kinds: list[str], symmetries: int) -> str:

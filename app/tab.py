@@ -129,6 +129,7 @@ class Tab(SessionListener):
             self.controls.show_frame(frame)
             for panel in self.panels:
                 self._panel_call(panel.on_frame, frame)
+            self.controls.show_legend(frame)  # after the panels: it lists what they drew
         self.frames_drawn += 1
         self.player.wake()
 

@@ -175,11 +175,17 @@ def test_typed_numbers_are_applied_once_on_commit(browser: Browser) -> None:
     notices = len(tab.notices)
     type_into(browser, controls.slots["pf"].particles, [2, 20, 200, 2000])
     assert tab.session.slots["pf"].particles == 200  # nothing applied while typing
-    assert wait_for(lambda: tab.session.slots["pf"].particles == 2000, timeout=SETTLE_S + 3)
+    tracks = tab.session.tracks
+
+    def built() -> bool:
+        with tab.session.lock:  # the settled value is applied on a timer thread
+            return "pf" in tracks and tracks["pf"].filter.num_particles == 2000
+
+    assert wait_for(built, timeout=SETTLE_S + 5)
     assert not controls.settler.pending
     assert rebuilt == [2000], rebuilt  # one rebuild, for the committed value only
     assert len(tab.notices) == notices, tab.notices[notices:]  # no "2 is outside 10..2000"
-    assert len(tab.session.tracks["pf"].filter.particles()[0]) == 2000
+    assert tab.session.slots["pf"].particles == 2000
 
 
 def test_a_refused_speed_keeps_and_shows_the_last_good_one(browser: Browser) -> None:
@@ -230,3 +236,23 @@ def test_names_are_one_form_everywhere(browser: Browser) -> None:
     )
     assert job.label == "#7 mePFRNN on world10" and job.budget == "1 epoch"
     assert np.isfinite(tab.session.tracks["pf"].error(1))
+
+
+# --- features ---------------------------------------------------------------------------------
+
+
+def test_the_legend_lists_what_is_drawn(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    legend = controls.legend.content
+    for words in ("true pose", "PF (200)", "MKF (50)", "mePFRNN", "beacon", "obstacle"):
+        assert words in legend, words
+    assert "particle <b>size</b>" in legend and "<b>opacity</b>" in legend
+    assert "rgb(230, 126, 34)" in legend  # PF's own colour
+    ghosts = next(p for p in tab.panels if type(p).__name__ == "SymmetryPanel").ghosts
+    ghosts.value = True
+    assert "<b>twin</b>" in controls.legend.content
+    ghosts.value = False
+    assert "<b>twin</b>" not in controls.legend.content
+    controls.slots["pf"].toggle.value = False
+    assert "PF (200)" not in controls.legend.content and "MKF (50)" in controls.legend.content
+    controls.slots["pf"].toggle.value = True

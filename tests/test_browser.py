@@ -282,3 +282,25 @@ def test_typed_values_apply_on_commit_and_refusals_restore(
         )
         assert tab.player.speed == good
         assert wait_for(lambda: speed.input_value() == f"{good:g}", timeout=5), speed.input_value()
+
+
+def test_the_legend_explains_the_scene(chromium: Path, lab: Lab, tmp_path: Path) -> None:
+    with open_page(chromium, lab, tmp_path / "profile", 1280, 720) as (page, tab, _):
+        legend = page.locator("xpath=//*[normalize-space()='Legend']/ancestor::*[4]").first
+        page.get_by_text("true pose").first.wait_for(timeout=10_000)
+        text = page.inner_text("body")
+        for words in ("true pose", "PF (200)", "MKF (50)", "beacon", "obstacle", "opacity"):
+            assert words in text, words
+        # Each filter's glyphs in its own colour, drawn in the page.
+        fills = page.eval_on_selector_all(
+            "svg polygon", "els => els.map(e => e.getAttribute('fill'))"
+        )
+        assert "rgb(230, 126, 34)" in fills and "rgb(142, 68, 173)" in fills
+        page.get_by_text("true pose").first.scroll_into_view_if_needed()
+        OUTPUT.mkdir(exist_ok=True)
+        legend.screenshot(path=str(OUTPUT / "legend.png"))
+        # Without a filter the legend drops its rows (no stale entries).
+        tab.controls.slots["pf"].toggle.value = False
+        page.wait_for_function(
+            "() => !document.body.innerText.includes('PF (200): estimate')", timeout=10_000
+        )
