@@ -152,6 +152,19 @@ class LabControls:
             )
         with gui.add_folder("Filters"):
             self.slots = {kind: _SlotWidgets(self, kind) for kind in self.session.slots}
+        with gui.add_folder("Show"):
+            self.show_measurement = gui.add_checkbox(
+                "Measurement",
+                ctx.view.show_measurement,
+                hint="Lines from the true pose to the beacons measured now, with the noisy "
+                "ranges the filters are given",
+            )
+            self.show_heatmap = gui.add_checkbox(
+                "Likelihood heat map",
+                ctx.view.show_heatmap,
+                hint="How likely this measurement is at every point of the map (the PF's "
+                "range likelihood): where the particles will gain weight",
+            )
         # Live numbers and the error plot sit in their own panel on the left, always in view.
         self.numbers_panel = gui.add_panel()
         self.numbers_tab = self.numbers_panel.add_tab("Live numbers", viser.Icon.CHART_LINE)
@@ -183,6 +196,8 @@ class LabControls:
         on(self.play, ctx.player.toggle, "on_click")
         on(self.stepper, self._step, "on_click")
         on(self.time, lambda: s.seek(int(self.time.value)))
+        on(self.show_measurement, self._show_layers)
+        on(self.show_heatmap, self._show_layers)
         self.settler = Settler(self._callback)
         self.settler.watch(self.speed, lambda v: ctx.player.set_speed(float(v)))  # type: ignore[arg-type]
         for kind, w in self.slots.items():
@@ -198,6 +213,12 @@ class LabControls:
                 return
             self.ctx.guarded(fn)
             self.sync()  # whatever happened, show the session's real state
+
+    def _show_layers(self) -> None:
+        """A show/hide option changed: tell the scene and draw the step again."""
+        self.ctx.view.show_measurement = bool(self.show_measurement.value)
+        self.ctx.view.show_heatmap = bool(self.show_heatmap.value)
+        self.session.refresh()
 
     def _step(self) -> None:
         self.ctx.player.pause()

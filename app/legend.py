@@ -11,12 +11,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from mepfrnn.lab.plots import css
-from mepfrnn.lab.scene import BEACON_COLOR, TRUTH_COLOR, WALL_COLOR
+from mepfrnn.lab.scene import BEACON_COLOR, MEASURE_COLOR, TRUTH_COLOR, WALL_COLOR
 
 Rgb = tuple[int, int, int]
 ARROW = "2,3 18,9 2,15 6,9"  # an arrow pointing right in an 20x18 box
 TWIN_COLOR: Rgb = (25, 25, 25)  # the exact twins of the Symmetry tab
-MEASURE_COLOR: Rgb = (214, 48, 49)
 
 
 @dataclass(frozen=True)
@@ -100,7 +99,7 @@ def legend_html(
     if measurement:
         rows.append(
             _row(
-                line_icon(MEASURE_COLOR, dashed=True),
+                line_icon(MEASURE_COLOR),
                 "<b>measurement</b>: the beacons measured now, labelled with the noisy range",
             )
         )

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import viser
 
+from mepfrnn.explain import likelihood_map
+from mepfrnn.filters.pf import PFConfig
 from mepfrnn.lab.geometry import (
     ARROW_FACES,
     ARROW_VERTICES,
@@ -33,6 +35,7 @@ from mepfrnn.lab.geometry import (
     yaw_wxyz,
 )
 from mepfrnn.lab.session import FilterFrame, Frame
+from mepfrnn.ssm import RangeLikelihood
 from mepfrnn.world import World
 
 WALL_HEIGHT = 0.35
@@ -43,6 +46,10 @@ BORDER_COLOR = (40, 44, 52)
 BEACON_COLOR = (241, 196, 15)
 TRUTH_COLOR = (25, 25, 25)
 HALO_COLOR = (255, 255, 255)
+MEASURE_COLOR = (214, 48, 49)
+#: The heat map shows the likelihood the PF weights with, on a grid of 4 x 4 points per cell.
+HEAT_LIKELIHOOD = RangeLikelihood(PFConfig().measurement_std)
+HEAT_PER_CELL = 4
 
 
 @dataclass(frozen=True)
@@ -199,7 +206,11 @@ class SceneView:
 
     def __init__(self, scene: viser.SceneApi) -> None:
         self.scene = scene
-        self.measurement_shown = False  # the measurement lines are drawn (for the legend)
+        self.show_measurement = True  # draw the lines to the measured beacons
+        self.show_heatmap = False  # the likelihood of the current measurement on the floor
+        self._heat: viser.ImageHandle | None = None
+        self.measurement_shown = False  # they are drawn now (for the legend)
+        self._range_labels: list[viser.LabelHandle] = []
         self.world: World | None = None
         self.style = Style()
         self._filters: dict[str, _FilterNodes] = {}
@@ -289,6 +300,8 @@ class SceneView:
         shown = {f.slot for f in frame.filters}
         for kind in [k for k in self._filters if k not in shown]:
             self._filters.pop(kind).remove()
+        self._draw_measurement(frame)
+        self._draw_heatmap(frame)
         for layer, f in enumerate(frame.filters):
             nodes = self._filters.get(f.slot)
             if nodes is None or nodes.color != tuple(f.color):
@@ -297,6 +310,68 @@ class SceneView:
                 nodes = _FilterNodes(self.scene, f.slot, tuple(f.color), self.style, layer)
                 self._filters[f.slot] = nodes
             nodes.draw(f)
+
+    def _draw_measurement(self, frame: Frame) -> None:
+        """Lines from the true pose to the beacons measured at this step, each labelled with
+        its noisy range (what the filters were given), or nothing when switched off."""
+        if not self.show_measurement or frame.measured is None or frame.measurement is None:
+            if self.measurement_shown:
+                self.scene.remove_by_name("/measurement")
+                self._range_labels = []
+                self.measurement_shown = False
+            return
+        z = WALL_HEIGHT + 0.09
+        beacons = frame.world.beacon_array[frame.measured]
+        start = np.broadcast_to(frame.true_pose[:2], beacons.shape)
+        segments = np.stack([start, beacons], axis=1)  # (k, 2, 2)
+        points = np.concatenate([segments, np.full((*segments.shape[:2], 1), z)], axis=-1)
+        self.scene.add_line_segments(
+            "/measurement/lines", points, MEASURE_COLOR, thickness=self.style.line * 0.8
+        )
+        if len(self._range_labels) != len(beacons):
+            self.scene.remove_by_name("/measurement/ranges")
+            self._range_labels = [
+                self.scene.add_label(
+                    f"/measurement/ranges/{i}", "", font_screen_scale=0.8, anchor="center-center"
+                )
+                for i in range(len(beacons))
+            ]
+        for label, a, b, r in zip(
+            self._range_labels, start, beacons, frame.measurement, strict=True
+        ):
+            where = a + 0.62 * (b - a)  # nearer the beacon: the labels do not pile up
+            label.position = (float(where[0]), float(where[1]), z + 0.02)
+            label.text = f"{r:.2f}"
+        self.measurement_shown = True
+
+    def _draw_heatmap(self, frame: Frame) -> None:
+        """The likelihood of this step's measurement over the map (the PF's Gaussian range
+        likelihood, sigma 0.3), as a red overlay on the floor: bright where a particle would
+        get a large weight from this measurement alone."""
+        if not self.show_heatmap or frame.measurement is None:
+            if self._heat is not None:
+                self._heat.remove()
+                self._heat = None
+            return
+        values = likelihood_map(frame.world, frame.measurement, HEAT_LIKELIHOOD, HEAT_PER_CELL)
+        rgba = np.zeros((*values.shape, 4), dtype=np.uint8)
+        rgba[..., :3] = MEASURE_COLOR
+        rgba[..., 3] = (200 * np.sqrt(values)).astype(np.uint8)
+        image = rgba[::-1]  # image rows run top-down, the map's rows bottom-up
+        w, h = frame.world.width, frame.world.height
+        if self._heat is not None:
+            self._heat.image = image
+            return
+        self._heat = self.scene.add_image(
+            "/heat",
+            image,
+            render_width=float(w),
+            render_height=float(h),
+            format="png",
+            cast_shadow=False,
+            receive_shadow=False,
+            position=(w / 2, h / 2, 0.006),
+        )
 
     def recolor_cloud(self, kind: str, colors: np.ndarray | None) -> bool:
         """Colour a filter's drawn cloud per particle, ``colors`` (K, 3) RGB 0-255, or back
@@ -317,8 +392,11 @@ class SceneView:
 
     def clear(self) -> None:
         """Remove everything this view drew."""
-        for name in ("/ext", "/filters", "/truth", "/world"):
+        for name in ("/ext", "/filters", "/truth", "/world", "/measurement", "/heat"):
             self.scene.remove_by_name(name)
+        self._range_labels = []
+        self.measurement_shown = False
+        self._heat = None
         self._filters.clear()
         self._truth_path = None
         self._truth_marker = None

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.explain import measured_beacons
 from mepfrnn.filters.base import Color
 from mepfrnn.kinds import title
 from mepfrnn.lab.catalog import CheckpointCatalog, CheckpointChoice, WorldCatalog
@@ -61,6 +62,8 @@ class Frame:
     true_path: np.ndarray  # (t + 1, 2): the start, then the positions after steps 1..t
     true_pose: np.ndarray  # (3,)
     filters: tuple[FilterFrame, ...]
+    measurement: np.ndarray | None = None  # (k,) the noisy ranges measured after step t
+    measured: np.ndarray | None = None  # (k,) the beacons they came from (nearest first)
 
 
 class SessionListener:
@@ -200,6 +203,8 @@ class Session:
             if failed:
                 self._emit_slots()
             true_path = np.concatenate([traj.start[None, :2], traj.states[:t, :2]], axis=0)
+            measurement = traj.measurements[0, t - 1].numpy().astype(np.float64)
+            measured, _ = measured_beacons(world, traj.states[t - 1, :2], len(measurement))
             return Frame(
                 world=world,
                 seed=traj.seed,
@@ -208,6 +213,8 @@ class Session:
                 true_path=true_path,
                 true_pose=traj.states[t - 1].copy(),
                 filters=tuple(filters),
+                measurement=measurement,
+                measured=measured,
             )
 
     def _require(self) -> tuple[World, Trajectory, int]:
@@ -347,6 +354,11 @@ class Session:
                 self._emit_frame()
                 raise
             self._emit_slots()
+            self._emit_frame()
+
+    def refresh(self) -> None:
+        """Draw the current step again (a view option changed, nothing in the session)."""
+        with self.lock:
             self._emit_frame()
 
     def seek(self, t: int) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from lab_client import untrained_checkpoint, wait_for
-from test_app import Browser, last_notice, open_tab, upload
+from test_app import Browser, last_notice, node, open_tab, upload
 from viser import GuiEvent
 
 from mepfrnn.lab.catalog import CheckpointCatalog, WorldCatalog
@@ -256,3 +256,44 @@ def test_the_legend_lists_what_is_drawn(browser: Browser) -> None:
     controls.slots["pf"].toggle.value = False
     assert "PF (200)" not in controls.legend.content and "MKF (50)" in controls.legend.content
     controls.slots["pf"].toggle.value = True
+
+
+def test_the_measurement_is_drawn_with_its_noisy_ranges(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    s = tab.session
+    for t in (1, 7):
+        controls.time.value = t
+        lines = node(tab, "/measurement/lines").points  # (k, 2, 3)
+        truth, world = s.trajectory.states[t - 1], s.world
+        assert len(lines) == s.sim.num_beacons
+        np.testing.assert_allclose(lines[:, 0, :2], np.tile(truth[:2], (len(lines), 1)), atol=1e-5)
+        # The far ends are the k nearest beacons, nearest first.
+        distances = np.linalg.norm(world.beacon_array - truth[:2], axis=1)
+        nearest = world.beacon_array[np.argsort(distances)[: len(lines)]]
+        np.testing.assert_allclose(lines[:, 1, :2], nearest, atol=1e-5)
+        ranges = s.trajectory.measurements[0, t - 1].numpy()
+        labels = [node(tab, f"/measurement/ranges/{i}").text for i in range(len(lines))]
+        assert labels == [f"{r:.2f}" for r in ranges]
+    assert "<b>measurement</b>" in controls.legend.content
+    controls.show_measurement.value = False
+    assert tab.client.scene.get_handle_by_name("/measurement/lines") is None
+    assert "<b>measurement</b>" not in controls.legend.content
+    controls.show_measurement.value = True
+    assert tab.client.scene.get_handle_by_name("/measurement/lines") is not None
+
+
+def test_the_likelihood_heat_map_lights_up_the_truth(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    assert tab.client.scene.get_handle_by_name("/heat") is None  # off by default
+    controls.show_heatmap.value = True
+    controls.time.value = 12
+    world, truth = tab.session.world, tab.session.trajectory.states[11]
+    image = np.asarray(node(tab, "/heat").image)
+    per_cell = image.shape[0] // world.height
+    assert image.shape == (world.height * per_cell, world.width * per_cell, 4)
+    row = image.shape[0] - 1 - int(truth[1] * per_cell)  # image rows run top-down
+    alpha = image[..., 3].astype(float)
+    assert alpha[row, int(truth[0] * per_cell)] >= 0.7 * alpha.max()
+    assert (alpha < 0.1 * alpha.max()).mean() > 0.5  # most of the map is dark
+    controls.show_heatmap.value = False
+    assert tab.client.scene.get_handle_by_name("/heat") is None

@@ -304,3 +304,27 @@ def test_the_legend_explains_the_scene(chromium: Path, lab: Lab, tmp_path: Path)
         page.wait_for_function(
             "() => !document.body.innerText.includes('PF (200): estimate')", timeout=10_000
         )
+
+
+def _pixels_near(png: bytes, rgb: tuple[int, int, int], tolerance: int = 40) -> int:
+    import numpy as np
+
+    image = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    return int((np.abs(image - np.array(rgb)).sum(-1) < tolerance).sum())
+
+
+def test_the_measurement_lines_are_drawn_and_can_be_hidden(
+    chromium: Path, lab: Lab, tmp_path: Path
+) -> None:
+    from mepfrnn.lab.scene import MEASURE_COLOR
+
+    with open_page(chromium, lab, tmp_path / "profile") as (page, tab, _):
+        _close_notifications(page)
+        time.sleep(1.5)
+        canvas = page.locator("canvas").first
+        shown = _pixels_near(canvas.screenshot(), MEASURE_COLOR)
+        page.get_by_text("Measurement", exact=True).first.click()  # the Show checkbox
+        assert wait_for(lambda: not tab.scene.measurement_shown, timeout=10)
+        time.sleep(1.5)
+        hidden = _pixels_near(canvas.screenshot(), MEASURE_COLOR)
+        assert shown > 80 and hidden < shown / 4, (shown, hidden)

@@ -1,0 +1,50 @@
+"""mepfrnn.explain: the computations behind the lab's teaching views."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from mepfrnn.explain import ess, likelihood_map, measured_beacons, weight_histogram
+from mepfrnn.simulate import simulate
+from mepfrnn.ssm import RangeLikelihood, SimConfig
+from mepfrnn.world import get_world
+
+
+def test_measured_beacons_are_the_ones_the_simulator_measured() -> None:
+    world = get_world("world27")
+    sims = simulate(world, 1, SimConfig(steps=20), seed=4)
+    for t in range(20):
+        xy = sims.states[0, t, :2].numpy()
+        index, distance = measured_beacons(world, xy, 5)
+        beacons = world.beacon_array[index]
+        np.testing.assert_allclose(np.linalg.norm(beacons - xy, axis=1), distance, atol=1e-4)
+        # The i-th measured range is the i-th nearest beacon's distance plus U[-0.1, 0.1].
+        noise = sims.measurements[0, t].numpy() - distance
+        assert np.all(np.abs(noise) <= 0.1 + 1e-5)
+        others = np.delete(np.arange(len(world.beacons)), index)
+        far = np.linalg.norm(world.beacon_array[others] - xy, axis=1)
+        assert far.min() >= distance.max() - 1e-5
+
+
+def test_ess_and_the_weight_histogram() -> None:
+    assert abs(ess(np.full(50, 0.02)) - 50.0) < 1e-9
+    assert abs(ess(np.array([1.0, 0.0, 0.0])) - 1.0) < 1e-12
+    assert abs(ess(np.array([0.5, 0.5, 0.0, 0.0])) - 2.0) < 1e-12
+    counts, labels = weight_histogram(np.full(10, 1.0))
+    assert counts.sum() == 10 and counts[labels.index("0.9-1.1")] == 10
+    counts, labels = weight_histogram(np.array([97.0, 1.0, 1.0, 1.0] + [0.0] * 96))
+    assert counts[labels.index(">20")] == 1 and counts[labels.index("<0.01")] == 96
+
+
+def test_the_likelihood_map_is_bright_at_the_truth_and_dark_in_walls() -> None:
+    world = get_world("labyrinth")  # no symmetry: one bright spot
+    sims = simulate(world, 1, SimConfig(steps=5), seed=1)
+    truth = sims.states[0, -1, :2].numpy()
+    values = likelihood_map(world, sims.measurements[0, -1].numpy(), RangeLikelihood(0.3), 4)
+    assert values.shape == (world.height * 4, world.width * 4) and values.max() == 1.0
+    row, col = np.unravel_index(np.argmax(values), values.shape)
+    assert np.linalg.norm((np.array([col, row]) + 0.5) / 4 - truth) < 0.5
+    iy, ix = np.nonzero(world.blocked)
+    assert np.all(values[iy * 4 + 1, ix * 4 + 1] == 0.0)
+    assert torch.isfinite(torch.as_tensor(values)).all()
