@@ -8,6 +8,7 @@ world file dropped into ``worlds/`` or a checkpoint written by a job shows up at
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import threading
@@ -20,8 +21,17 @@ from mepfrnn.lab.config import LabConfig
 from mepfrnn.lab.scene import configure_lighting, top_down_pose
 from mepfrnn.lab.tab import Tab
 from mepfrnn.lab.training import JobManager, JobState, TrainingJob
+from mepfrnn.memory import release_free_memory
 
 log = logging.getLogger(__name__)
+
+#: Seconds after a tab closes before its memory is collected and handed back.
+RECLAIM_DELAY_S = 2.0
+
+
+def _reclaim_memory() -> None:
+    gc.collect()
+    release_free_memory()
 
 
 class Lab:
@@ -98,6 +108,11 @@ class Lab:
             tab = self.tabs.pop(client.client_id, None)
         if tab is not None:
             tab.close()
+            # A tab is a web of cycles (handles, callbacks) and its threads finish their last
+            # step after close(): collect it a moment later, then give the memory back.
+            timer = threading.Timer(RECLAIM_DELAY_S, _reclaim_memory)
+            timer.daemon = True
+            timer.start()
 
     def tab_list(self) -> list[Tab]:
         with self._tabs_lock:

@@ -71,12 +71,22 @@ class HeadlessClient:
             await ws.send(self._camera_message())
             self._connected.set()
             while not self._stop.is_set():
+                for message in self.outgoing():
+                    await ws.send(message)
                 try:
-                    raw = await asyncio.wait_for(ws.recv(), 0.1)
+                    raw = await asyncio.wait_for(ws.recv(), 0.02)
                 except asyncio.TimeoutError:
                     continue
                 self.frames_received += 1
                 self.bytes_received += len(raw)
+                self.on_frame(raw)
+
+    def on_frame(self, raw: bytes) -> None:
+        """Called with every frame the server sends (subclasses decode what they need)."""
+
+    def outgoing(self) -> list[bytes]:
+        """Messages to send to the server now (subclasses queue GUI events here)."""
+        return []
 
     def close(self) -> None:
         self._stop.set()

@@ -84,8 +84,10 @@ def serve(args: argparse.Namespace) -> int:
     import torch
 
     from mepfrnn.lab.server import Lab, LabConfig  # pulls in viser: import only when serving
+    from mepfrnn.memory import limit_malloc_arenas
 
     torch.set_num_threads(1)
+    limit_malloc_arenas()  # a long-lived server: closed tabs' memory must come back
 
     config = LabConfig(
         host=args.host, port=args.port, worlds_dir=args.worlds, checkpoints_dir=args.checkpoints
