@@ -23,13 +23,14 @@ import numpy as np
 import viser
 
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.explain import weight_histogram
 from mepfrnn.kinds import title
 from mepfrnn.lab.filters import particle_range
 from mepfrnn.lab.legend import LegendFilter, legend_html
 from mepfrnn.lab.panels import PanelContext
 from mepfrnn.lab.playback import MAX_SPEED, MIN_SPEED
-from mepfrnn.lab.plots import ErrorPlot, css
-from mepfrnn.lab.session import MAX_SEED, Frame, parse_seed
+from mepfrnn.lab.plots import ErrorPlot, EssPlot, css
+from mepfrnn.lab.session import MAX_SEED, RESAMPLING_SCHEMES, Frame, parse_seed
 from mepfrnn.world import World
 
 NO_CHECKPOINT = "(none fits this world: train one)"
@@ -39,6 +40,19 @@ BACK, FORWARD = "◀ Back", "Forward ▶"
 TWINS_NODE = "/ext/symmetrypanel/twins"
 #: A typed value is applied once it has not changed for this long (seconds).
 SETTLE_S = 0.7
+PHASE_COLORS = {"predict": "#2471a3", "weight": "#b9770e", "resample": "#1e8449"}
+PHASE_OFF_TEXT = (
+    "Off: each step is shown after all three phases. On: **Forward** shows one phase at a "
+    "time for PF and MKF."
+)
+PHASE_TEXT = {
+    "predict": "**1 predict**: every particle moved by the known motion plus noise; the "
+    "weights are those it carried in (equal after a resampling).",
+    "weight": "**2 weight**: the measurement reweights each particle by how well its "
+    "distances to the beacons match the measured ranges (size and opacity = weight).",
+    "resample": "**3 resample**: K particles drawn by weight: heavy ones are copied, light "
+    "ones die, all weights equal again. Then the next step predicts.",
+}
 
 
 class Settler:
@@ -150,6 +164,35 @@ class LabControls:
             self.speed = gui.add_slider(
                 "Speed (steps/s)", MIN_SPEED, MAX_SPEED, 0.5, ctx.player.speed
             )
+        with gui.add_folder("Phases (PF, MKF)"):
+            self.phases = gui.add_checkbox(
+                "Phase stepping",
+                False,
+                hint="Forward and Back go predict -> weight -> resample within each step",
+            )
+            self.phase_info = gui.add_markdown(PHASE_OFF_TEXT)
+            classical = [k for k, slot in self.session.slots.items() if slot.classical]
+            self.resampling = {
+                kind: gui.add_dropdown(
+                    f"{title(kind)} resampling",
+                    RESAMPLING_SCHEMES,
+                    hint="multinomial: K independent draws; systematic: K evenly spaced "
+                    "draws with one random offset (less noise)",
+                )
+                for kind in classical
+            }
+            self.ess_threshold = {
+                kind: gui.add_slider(
+                    f"{title(kind)} ESS threshold",
+                    0.05,
+                    1.0,
+                    0.05,
+                    1.0,
+                    hint="Resample only when the effective sample size falls below this "
+                    "share of K (1: every step)",
+                )
+                for kind in classical
+            }
         with gui.add_folder("Filters"):
             self.slots = {kind: _SlotWidgets(self, kind) for kind in self.session.slots}
         with gui.add_folder("Show"):
@@ -174,6 +217,10 @@ class LabControls:
             self.plot = ErrorPlot(gui, self.numbers_tab, order=10.0, height=260)
             with gui.add_folder("Legend"):
                 self.legend = gui.add_html("")
+            self.weights_folder = gui.add_folder("Particle weights")
+            with self.weights_folder:
+                self.weight_table = gui.add_html("")
+            self.ess_plot = EssPlot(gui, self.weights_folder, order=1.0, height=200)
         self._legend_key: tuple[object, ...] | None = None
         self._legend_frame: Frame | None = None
         self.numbers_panel.dock_left()
@@ -197,8 +244,19 @@ class LabControls:
         on(self.stepper, self._step, "on_click")
         on(self.time, lambda: s.seek(int(self.time.value)))
         on(self.show_measurement, self._show_layers)
-        on(self.show_heatmap, self._show_layers)
         self.settler = Settler(self._callback)
+        on(self.phases, lambda: s.set_phase_stepping(bool(self.phases.value)))
+        for kind, menu in self.resampling.items():
+            on(menu, lambda k=kind, m=menu: s.configure(k, resampling=m.value))
+        for kind, slider in self.ess_threshold.items():
+            self.settler.watch(
+                slider,
+                lambda v, k=kind: s.configure(
+                    k,
+                    ess_threshold=None if float(v) >= 1.0 else float(v),  # type: ignore[arg-type]
+                ),
+            )
+        on(self.show_heatmap, self._show_layers)
         self.settler.watch(self.speed, lambda v: ctx.player.set_speed(float(v)))  # type: ignore[arg-type]
         for kind, w in self.slots.items():
             on(w.toggle, lambda k=kind, w=w: s.configure(k, enabled=w.toggle.value))
@@ -314,6 +372,11 @@ class LabControls:
                 self.speed.value = self.ctx.player.speed
                 self.sync_slots()
                 self.sync_play(self.ctx.player.playing)
+                self.phases.value = s.phase is not None
+                for kind, menu in self.resampling.items():
+                    menu.value = s.slots[kind].resampling
+                    threshold = s.slots[kind].ess_threshold
+                    self.ess_threshold[kind].value = 1.0 if threshold is None else threshold
                 self.show_legend()
             finally:
                 self._syncing = False
@@ -366,6 +429,9 @@ class LabControls:
                 self._syncing = syncing
         self.numbers.content = numbers_html(frame)
         self.plot.update(frame)
+        self.ess_plot.update(frame)
+        self.weight_table.content = weights_html(frame)
+        self.phase_info.content = phase_text(frame)
 
     def show_legend(self, frame: Frame | None = None) -> None:
         """The legend for what is drawn now (rebuilt only when that changes): the frame's
@@ -404,11 +470,60 @@ def numbers_html(frame: Frame) -> str:
         )
     if not rows:
         rows.append('<tr><td colspan="3"><i>no filter enabled</i></td></tr>')
+    phase = ""
+    if frame.phase is not None:
+        color = PHASE_COLORS[frame.phase]
+        phase = f' · <b style="color:{color}">{frame.phase}</b>'
     return (
         '<div style="font-size:0.85em">'
-        f"<div>step <b>{frame.t}</b> / {frame.steps} · seed {frame.seed} · "
+        f"<div>step <b>{frame.t}</b> / {frame.steps}{phase} · seed {frame.seed} · "
         f"true pose ({frame.true_pose[0]:.2f}, {frame.true_pose[1]:.2f})</div>"
         '<table style="width:100%;border-collapse:collapse">'
         '<tr><th style="text-align:left">filter</th><th style="text-align:right">error</th>'
         '<th style="text-align:right">MSE_c</th></tr>' + "".join(rows) + "</table></div>"
     )
+
+
+def phase_text(frame: Frame) -> str:
+    """What the shown phase is (phase stepping), and whether this step's cloud is resampled."""
+    if frame.phase is None:
+        return PHASE_OFF_TEXT
+    text = f"Step **{frame.t}**, " + PHASE_TEXT[frame.phase]
+    if frame.phase == "resample":
+        kept = [f.name for f in frame.filters if f.phased and f.resampled is False]
+        if kept:
+            text += (
+                f"<br/>Not resampled ({', '.join(kept)}): the ESS stayed above the threshold, "
+                "the weights carry over."
+            )
+        if frame.t == frame.steps:
+            text += "<br/>(The last step: nothing follows to resample for.)"
+    return text
+
+
+def weights_html(frame: Frame) -> str:
+    """Per particle filter: its effective sample size at the shown step (and phase) and a
+    histogram of its particles' weights in units of the uniform weight 1/K."""
+    blocks = []
+    for f in frame.filters:
+        if f.weights is None or f.particles is None or not f.phased and f.ess_path is None:
+            continue
+        k = len(f.weights)
+        counts, labels = weight_histogram(f.weights)
+        top = max(int(counts.max()), 1)
+        bars = "".join(
+            '<div style="display:flex;align-items:center;height:11px">'
+            f'<span style="width:4.2em;text-align:right;margin-right:4px">{label}</span>'
+            f'<span style="display:inline-block;height:9px;width:{70 * count / top:.1f}%;'
+            f'background:{css(f.color)}"></span>'
+            f'<span style="margin-left:3px">{count}</span></div>'
+            for label, count in zip(labels, counts.tolist(), strict=True)
+        )
+        blocks.append(
+            f"<div style='margin-bottom:6px'><b>{html.escape(f.name)}</b>: ESS "
+            f"<b>{f.ess:.0f}</b> of {k} ({f.ess / k:.0%})"
+            f"<div style='color:#666'>particles per weight, in units of 1/K:</div>{bars}</div>"
+        )
+    if not blocks:
+        return "<i>no particle filter enabled</i>"
+    return '<div style="font-size:0.75em">' + "".join(blocks) + "</div>"

@@ -44,6 +44,9 @@ class SlotConfig:
     enabled: bool = False
     particles: int = 0
     checkpoint: Path | None = None
+    # Particle filters (PF, MKF): the resampling scheme and the ESS threshold (None: every step)
+    resampling: str = "multinomial"
+    ess_threshold: float | None = None
 
     @property
     def spec(self) -> str | None:

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.explain import ess
 from mepfrnn.filters.base import Color, Filter
 from mepfrnn.kinds import title
 from mepfrnn.metrics import mse_c, squared_xy_error
@@ -92,6 +93,10 @@ class FilterTrack:
         self.sq_errors = np.zeros(steps, dtype=np.float64)
         self.particles: np.ndarray | None = None  # (T, K, 3), allocated on the first step
         self.weights: np.ndarray | None = None  # (T, K)
+        # Particle filters (PF, MKF) also say how each step began: the ancestors drawn by
+        # its resampling (row i: at the start of step i + 1; -1 where it did not resample).
+        self.ancestors: np.ndarray | None = None  # (T, K) int32
+        self.ess = np.full(steps, np.nan)  # effective sample size after each step
         self._estimates_t = torch.zeros((1, steps, 3))
         filt.reset(1, seed=trajectory.reset_seed)
 
@@ -131,13 +136,51 @@ class FilterTrack:
             return
         p = particles[0].detach().float().cpu().numpy()
         w = weights[0].detach().float().cpu().numpy()
+        steps = self.trajectory.steps
         if self.particles is None or self.particles.shape[1] != p.shape[0]:
-            steps = self.trajectory.steps
             self.particles = np.zeros((steps, p.shape[0], 3), dtype=np.float32)
             self.weights = np.zeros((steps, p.shape[0]), dtype=np.float32)
         assert self.weights is not None
         self.particles[i] = p
         self.weights[i] = w
+        self.ess[i] = ess(w)
+        if hasattr(self.filter, "last_ancestors"):
+            if self.ancestors is None:
+                self.ancestors = np.full((steps, p.shape[0]), -1, dtype=np.int32)
+            picked = self.filter.last_ancestors
+            if picked is not None:
+                self.ancestors[i] = picked.cpu().numpy()[: p.shape[0]]
+
+    @property
+    def has_phases(self) -> bool:
+        """True for a particle filter whose resampling is recorded (PF, MKF)."""
+        return self.ancestors is not None
+
+    def resampled(self, t: int) -> bool | None:
+        """Whether the cloud of step t was resampled at the start of step t + 1 (None when
+        that step is not recorded yet or does not exist)."""
+        if self.ancestors is None or t >= self.horizon:
+            return None
+        return bool(self.ancestors[t, 0] >= 0)
+
+    def phase_cloud(self, t: int, phase: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """The cloud of step t in one phase of the particle filter, (particles (K, 3),
+        weights (K,)): ``predict`` the particles moved by the motion, with the weights they
+        carried in (uniform after a resampling); ``weight`` after the measurement reweighted
+        them (what :meth:`cloud` gives); ``resample`` after the resampling that starts step
+        t + 1 (copies of the survivors, uniform weights; the weighted cloud when that step
+        did not resample, or does not exist)."""
+        assert self.particles is not None and self.weights is not None
+        particles, weights = self.particles[t - 1], self.weights[t - 1]
+        k = len(weights)
+        if phase == "predict" and self.ancestors is not None:
+            if t == 1 or self.ancestors[t - 1, 0] >= 0:
+                return particles, np.full(k, 1.0 / k, dtype=np.float32)
+            return particles, self.weights[t - 2]
+        if phase == "resample" and self.resampled(t):
+            assert self.ancestors is not None
+            return particles[self.ancestors[t]], np.full(k, 1.0 / k, dtype=np.float32)
+        return particles, weights
 
     def error(self, t: int) -> float:
         """Euclidean xy error after step t."""

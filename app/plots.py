@@ -92,6 +92,35 @@ class ErrorPlot(_Chart):
         )
 
 
+class EssPlot(_Chart):
+    """Effective sample size over K of every enabled particle filter, steps 1..t, on fixed
+    axes (1..T, 0..1): 1 is a uniform cloud, near 0 a cloud one particle dominates."""
+
+    def update(self, frame: Frame) -> None:
+        shown = [f for f in frame.filters if f.ess_path is not None and f.particles is not None]
+        if not shown:
+            self.hide()
+            return
+        x = np.arange(1, frame.t + 1, dtype=np.float64)
+        ys = tuple(
+            np.asarray(f.ess_path, dtype=np.float64) / max(len(f.particles), 1) for f in shown
+        )
+        series = tuple(uplot.Series(label=f.name, stroke=css(f.color), width=2) for f in shown)
+        key = (frame.steps, *(s["label"] for s in series), *(s["stroke"] for s in series))
+        self._show(
+            key,
+            (x, *ys),
+            (uplot.Series(label="step"), *series),
+            title="ESS / K per step",
+            scales={
+                "x": uplot.Scale(time=False, auto=False, range=(1.0, float(frame.steps))),
+                "y": uplot.Scale(auto=False, range=(0.0, 1.0)),
+            },
+            axes=(uplot.Axis(label="step"), uplot.Axis(label="ESS / K")),
+            legend=uplot.Legend(show=True, live=False),
+        )
+
+
 class TrainingPlot(_Chart):
     """A training job's training loss and validation MSE_c per epoch."""
 

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.explain import measured_beacons
+from mepfrnn.explain import ess, measured_beacons
 from mepfrnn.filters.base import Color
 from mepfrnn.kinds import title
 from mepfrnn.lab.catalog import CheckpointCatalog, CheckpointChoice, WorldCatalog
@@ -32,6 +32,10 @@ from mepfrnn.world import World
 log = logging.getLogger(__name__)
 
 MAX_SEED = 2**31 - 1
+#: The resampling schemes the particle filters offer (mepfrnn.filters.resampling).
+RESAMPLING_SCHEMES = ("multinomial", "systematic")
+#: The phases of one particle-filter step, in the order phase stepping shows them.
+PHASES = ("predict", "weight", "resample")
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,10 @@ class FilterFrame:
     mse: float  # MSE_c over steps 1..t
     errors: np.ndarray  # (t,) xy error of steps 1..t
     source: str = ""  # what it runs: the checkpoint (relative to the catalog root), or ""
+    ess: float = math.nan  # effective sample size of the weights drawn
+    ess_path: np.ndarray | None = None  # (t,) effective sample size after steps 1..t
+    phased: bool = False  # drawn in the frame's phase (a particle filter in phase stepping)
+    resampled: bool | None = None  # the cloud of step t was resampled (None: not known yet)
 
 
 @dataclass(frozen=True)
@@ -63,6 +71,7 @@ class Frame:
     true_pose: np.ndarray  # (3,)
     filters: tuple[FilterFrame, ...]
     measurement: np.ndarray | None = None  # (k,) the noisy ranges measured after step t
+    phase: str | None = None  # in phase stepping: predict, weight or resample (else None)
     measured: np.ndarray | None = None  # (k,) the beacons they came from (nearest first)
 
 
@@ -120,6 +129,7 @@ class Session:
         self.world: World | None = None
         self.trajectory: Trajectory | None = None
         self.time = 1
+        self.phase: str | None = None  # phase stepping on: the shown phase of step `time`
 
     # --- reading ----------------------------------------------------------------------------
 
@@ -180,11 +190,17 @@ class Session:
             world, traj, t = self._require()
             filters = []
             failed = False
+            phase = self.phase
             for kind, track in list(self.tracks.items()):
-                if not self._advance(track, t):
+                ahead = t + 1 if phase == "resample" and track.has_phases else t
+                if not self._advance(track, ahead):
                     failed = True
                     continue
                 cloud = track.cloud(t)
+                phased = phase is not None and track.has_phases and cloud is not None
+                if phased:
+                    assert phase is not None
+                    cloud = track.phase_cloud(t, phase)
                 filters.append(
                     FilterFrame(
                         slot=kind,
@@ -198,6 +214,10 @@ class Session:
                         mse=track.running_mse(t),
                         errors=track.errors(t),
                         source=self.checkpoint_source(kind),
+                        ess=math.nan if cloud is None else ess(cloud[1]),
+                        ess_path=None if cloud is None else track.ess[:t],
+                        phased=phased,
+                        resampled=track.resampled(t),
                     )
                 )
             if failed:
@@ -215,6 +235,7 @@ class Session:
                 filters=tuple(filters),
                 measurement=measurement,
                 measured=measured,
+                phase=phase,
             )
 
     def _require(self) -> tuple[World, Trajectory, int]:
@@ -291,6 +312,8 @@ class Session:
         enabled: bool | None = None,
         particles: int | None = None,
         checkpoint: Path | None | str = "",
+        resampling: str | None = None,
+        ess_threshold: float | None | str = "",
     ) -> None:
         """Change one filter slot (``checkpoint=""`` leaves it as it is). A change rebuilds
         that filter and replays it up to the current time; the other filters keep their
@@ -326,6 +349,28 @@ class Session:
                             f"world '{self.world.name if self.world else '?'}'"
                         )
                 new = new.with_(checkpoint=path)
+            if resampling is not None or ess_threshold != "":
+                if not slot.classical:
+                    raise MepfrnnError(f"{title(kind)} has no resampling setting")
+                if resampling is not None:
+                    if resampling not in RESAMPLING_SCHEMES:
+                        raise MepfrnnError(
+                            f"unknown resampling '{resampling}': use "
+                            + " or ".join(RESAMPLING_SCHEMES)
+                        )
+                    new = new.with_(resampling=resampling)
+                if ess_threshold != "":
+                    if ess_threshold is not None and not (
+                        isinstance(ess_threshold, (int, float))
+                        and math.isfinite(ess_threshold)
+                        and 0 < ess_threshold <= 1
+                    ):
+                        raise MepfrnnError(
+                            f"the ESS threshold must be in (0, 1], not {ess_threshold}"
+                        )
+                    new = new.with_(
+                        ess_threshold=None if ess_threshold is None else float(ess_threshold)
+                    )
             if enabled is not None:
                 new = new.with_(enabled=bool(enabled))
             if new.enabled and new.spec is None:
@@ -371,11 +416,35 @@ class Session:
             self._emit_frame()
 
     def step(self, delta: int = 1) -> bool:
-        """Move ``delta`` steps; False when already at the end (or start)."""
+        """Move ``delta`` steps (in phase stepping: ``delta`` phases); False when already at
+        the end (or start)."""
         with self.lock:
+            if self.phase is not None:
+                return self._step_phase(delta)
             before = self.time
             self.seek(self.time + delta)
             return self.time != before
+
+    def set_phase_stepping(self, on: bool) -> None:
+        """Phase stepping: Forward and Back go predict -> weight -> resample within a step
+        (particle filters drawn in that phase; others as they are after the step)."""
+        with self.lock:
+            phase = "weight" if on else None
+            if phase == self.phase or (on and self.phase is not None):
+                return
+            self.phase = phase
+            self._emit_frame()
+
+    def _step_phase(self, delta: int) -> bool:
+        assert self.phase is not None
+        index = (self.time - 1) * len(PHASES) + PHASES.index(self.phase) + int(delta)
+        index = min(max(index, 0), self.steps * len(PHASES) - 1)
+        t, phase = index // len(PHASES) + 1, PHASES[index % len(PHASES)]
+        if (t, phase) == (self.time, self.phase):
+            return False
+        self.time, self.phase = t, phase
+        self._emit_frame()
+        return True
 
     def prefetch(self) -> bool:
         """Record one more step of the filter that is furthest behind; False when all are
@@ -473,6 +542,8 @@ class Session:
         assert spec is not None
         try:
             filt = build_filter(spec, self.world, self.sim, device=self.device)
+            if slot.classical and hasattr(filt, "set_resampling"):
+                filt.set_resampling(slot.resampling, slot.ess_threshold)
             track = FilterTrack(kind, spec, filt, self.trajectory)
             track.advance_to(self.time)
         except Exception as error:

@@ -297,3 +297,84 @@ def test_the_likelihood_heat_map_lights_up_the_truth(browser: Browser) -> None:
     assert (alpha < 0.1 * alpha.max()).mean() > 0.5  # most of the map is dark
     controls.show_heatmap.value = False
     assert tab.client.scene.get_handle_by_name("/heat") is None
+
+
+def drawn_cloud(tab, kind: str) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
+    cloud = node(tab, f"/filters/{kind}/cloud")
+    return np.array(cloud.batched_positions)[:, :2], np.array(cloud.batched_opacities)
+
+
+def test_phase_stepping_shows_predict_weight_and_resample(browser: Browser) -> None:
+    from mepfrnn.lab.controls import FORWARD
+
+    tab, controls = browser.tab, browser.tab.controls
+    s = tab.session
+    controls.phases.value = True
+    assert s.phase == "weight" and s.time == 1
+    seen = []
+    for _ in range(4):
+        controls.stepper.value = FORWARD
+        seen.append((s.time, s.phase))
+    assert seen == [(1, "resample"), (2, "predict"), (2, "weight"), (2, "resample")]
+    track = s.tracks["pf"]
+    particles, weights = track.particles, track.weights
+    # resample (step 2): copies of step 2's particles, chosen by weight, all equally opaque.
+    positions, opacity = drawn_cloud(tab, "pf")
+    ancestors = track.ancestors[2]
+    assert (ancestors >= 0).all()
+    np.testing.assert_allclose(positions, particles[1][ancestors, :2], atol=1e-5)
+    assert np.ptp(opacity) < 1e-6
+    heavy = np.argsort(weights[1])[-5:]
+    assert np.isin(heavy, ancestors).any()  # the heaviest survive ...
+    assert len(np.unique(ancestors)) < len(ancestors)  # ... as copies, and some die
+    assert "resample" in controls.phase_info.content
+    # predict (step 3): those copies moved by the motion (plus a little noise), weights equal.
+    controls.stepper.value = FORWARD
+    positions, opacity = drawn_cloud(tab, "pf")
+    motion = s.trajectory.motions[0, 2, :2].numpy()
+    assert np.abs(positions - (particles[1][ancestors, :2] + motion)).max() < 0.25
+    assert np.ptp(opacity) < 1e-6
+    # weight (step 3): the filter's recorded cloud after the measurement.
+    controls.stepper.value = FORWARD
+    positions, opacity = drawn_cloud(tab, "pf")
+    np.testing.assert_allclose(positions, particles[2][:, :2], atol=1e-5)
+    assert np.ptp(opacity) > 0.1
+    assert f"ESS <b>{track.ess[2]:.0f}</b>" in controls.weight_table.content
+    # Back goes through the phases too; off shows whole steps again.
+    controls.stepper.value = "◀ Back"
+    assert (s.time, s.phase) == (3, "predict")
+    controls.phases.value = False
+    assert s.phase is None and s.time == 3
+
+
+def test_resampling_scheme_and_ess_threshold_are_controls(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    s = tab.session
+    controls.resampling["pf"].value = "systematic"
+    controls.ess_threshold["pf"].value = 0.3
+    assert s.slots["pf"].resampling == "systematic" and s.slots["pf"].ess_threshold == 0.3
+    filt = s.tracks["pf"].filter
+    assert filt.config.resampling == "systematic" and filt.config.ess_threshold == 0.3
+    controls.time.value = 40
+    track = s.tracks["pf"]
+    done = [track.resampled(t) for t in range(1, 39)]
+    # Resampled exactly where the ESS after the step fell below 30% of K.
+    expected = [bool(track.ess[t - 1] < 0.3 * 200) for t in range(1, 39)]
+    assert done == expected and not all(done)
+    # The ESS plot shows ESS / K of every particle filter, on a fixed 0..1 axis.
+    plot = controls.ess_plot.handle
+    clouds = [k for k, t in s.tracks.items() if t.particles is not None]
+    assert plot is not None and len(plot.data) == 1 + len(clouds)
+    np.testing.assert_allclose(plot.data[1 + clouds.index("pf")], track.ess[:40] / 200)
+    assert plot.scales["y"]["range"] == (0.0, 1.0)
+    kept = next(t for t in range(1, 39) if not done[t - 1])
+    controls.phases.value = True
+    controls.time.value = kept
+    while s.phase != "resample":
+        controls.stepper.value = "Forward ▶"
+    assert "Not resampled" in controls.phase_info.content
+    positions, _ = drawn_cloud(tab, "pf")
+    np.testing.assert_allclose(positions, track.particles[kept - 1][:, :2], atol=1e-5)
+    controls.phases.value = False
+    controls.ess_threshold["pf"].value = 1.0  # every step again
+    assert s.slots["pf"].ess_threshold is None

@@ -328,3 +328,29 @@ def test_the_measurement_lines_are_drawn_and_can_be_hidden(
         time.sleep(1.5)
         hidden = _pixels_near(canvas.screenshot(), MEASURE_COLOR)
         assert shown > 80 and hidden < shown / 4, (shown, hidden)
+
+
+def test_phase_stepping_in_the_page(chromium: Path, lab: Lab, tmp_path: Path) -> None:
+    with open_page(chromium, lab, tmp_path / "profile", 1600, 1000) as (page, tab, _):
+        tab.player.prefetch = False
+        page.get_by_text("Phase stepping", exact=True).first.click()
+        assert wait_for(lambda: tab.session.phase == "weight", timeout=10)
+        forward = page.get_by_role("button", name="Forward ▶").first
+        for time_step, phase in ((1, "resample"), (2, "predict"), (2, "weight")):
+            forward.click()
+            assert wait_for(lambda p=phase: tab.session.phase == p, timeout=10), phase
+            assert tab.session.time == time_step
+            page.wait_for_function(
+                f"() => /step\\s*{time_step}\\s*\\/\\s*100\\s*·\\s*{phase}/"
+                ".test(document.body.innerText)",
+                timeout=10_000,
+            )
+        text = page.inner_text("body")
+        assert "2 weight" in text and "ESS / K per step" in text
+        assert "particles per weight" in text
+        choose(page, "PF resampling", "systematic")
+        assert wait_for(lambda: tab.session.slots["pf"].resampling == "systematic", timeout=10)
+        assert tab.session.tracks["pf"].filter.config.resampling == "systematic"
+        _close_notifications(page)
+        OUTPUT.mkdir(exist_ok=True)
+        page.screenshot(path=str(OUTPUT / "phases.png"))

@@ -48,3 +48,35 @@ def test_the_likelihood_map_is_bright_at_the_truth_and_dark_in_walls() -> None:
     iy, ix = np.nonzero(world.blocked)
     assert np.all(values[iy * 4 + 1, ix * 4 + 1] == 0.0)
     assert torch.isfinite(torch.as_tensor(values)).all()
+
+
+def test_a_particle_filter_reports_its_ancestors_and_takes_a_resampling_choice() -> None:
+    from mepfrnn.errors import MepfrnnError
+    from mepfrnn.filters.pf import ParticleFilter
+
+    world = get_world("world10")
+    sims = simulate(world, 1, SimConfig(steps=6), seed=3)
+    pf = ParticleFilter(world, SimConfig(steps=6), 300)
+    pf.reset(1, seed=0)
+    pf.step(sims.motions[:, 0], sims.measurements[:, 0])
+    assert pf.last_ancestors is None  # the first step has nothing to resample
+    before = pf.particles()[0].clone()
+    pf.step(sims.motions[:, 1], sims.measurements[:, 1])
+    ancestors = pf.last_ancestors
+    assert ancestors is not None and ancestors.shape == (300,)
+    # After resampling each particle is a copy of its ancestor, then moved by the motion
+    # plus a little noise (process 0.02 and jitter 0.01 per axis).
+    moved = before[ancestors, :2] + sims.motions[0, 1, :2]
+    assert (pf.particles()[0, :, :2] - moved).abs().max() < 0.25
+    pf.set_resampling("systematic", 0.01)  # resample only when ESS < 1% of K: almost never
+    assert pf.config.resampling == "systematic" and pf.config.ess_threshold == 0.01
+    for t in (2, 3, 4):
+        spread = ess(pf.weights()[0].numpy())
+        pf.step(sims.motions[:, t], sims.measurements[:, t])
+        assert (pf.last_ancestors is None) == (spread >= 0.01 * 300), (t, spread)
+    try:
+        pf.set_resampling("stratified-ish", None)
+    except MepfrnnError as error:
+        assert "resampling" in str(error)
+    else:
+        raise AssertionError("an unknown scheme was accepted")

@@ -103,6 +103,9 @@ class ParticleFilterBase(Filter):
         self._trig = torch.empty(0)
         self._fresh = True
         self._estimate: torch.Tensor | None = None
+        #: Flat ancestor indices (B * K,) drawn at the start of the last step (None: that
+        #: step did not resample), for views that show the resampling (``mepfrnn.explain``).
+        self.last_ancestors: torch.Tensor | None = None
         jitter = [config.jitter_xy] * 2 + [config.jitter_heading]
         #: Jitter std per state row (3, 1, 1), or None without jitter.
         self._jitter = (
@@ -112,6 +115,17 @@ class ParticleFilterBase(Filter):
     @property
     def num_particles(self) -> int:
         return self._num_particles
+
+    def set_resampling(self, method: str, ess_threshold: float | None) -> None:
+        """Choose the resampling scheme and the ESS threshold (None: resample every step)
+        for the following steps, validated like the config."""
+        values = {**self.config.model_dump(), "resampling": method, "ess_threshold": ess_threshold}
+        try:
+            checked = type(self.config).model_validate(values)
+        except ValueError as error:
+            raise MepfrnnError(f"{self.name}: {error}") from None
+        self.config.resampling = checked.resampling
+        self.config.ess_threshold = checked.ess_threshold
 
     # --- streaming --------------------------------------------------------------------------
 
@@ -242,6 +256,7 @@ class ParticleFilterBase(Filter):
     def _resample(self) -> torch.Tensor | None:
         """Resample where due; returns the jitter std (3, B or 1, 1) of the resampled
         trajectories (0 for the others), or None."""
+        self.last_ancestors = None
         if self._fresh:
             return None
         k = self._num_particles
@@ -256,6 +271,7 @@ class ParticleFilterBase(Filter):
         if rows is not None:
             keep = torch.arange(self.batch_size * k, device=self.device)
             picked = torch.where(rows.repeat_interleave(k), picked, keep)
+        self.last_ancestors = picked
         source = self._state.view(self.state_rows, -1)
         target = self._spare.view(self.state_rows, -1)
         for row in range(self.state_rows):
