@@ -36,6 +36,8 @@ from mepfrnn.world import World
 NO_CHECKPOINT = "(none fits this world: train one)"
 NO_NATIVE = "(none trained on this world)"
 BACK, FORWARD = "◀ Back", "Forward ▶"
+#: The drive buttons and their turns (radians) before the step ahead.
+DRIVE = {"↶ Left": math.radians(30.0), "↑ Ahead": 0.0, "↷ Right": -math.radians(30.0)}
 #: The Symmetry tab's twin ghosts (the legend lists them while they are drawn).
 TWINS_NODE = "/ext/symmetrypanel/twins"
 #: A typed value is applied once it has not changed for this long (seconds).
@@ -164,6 +166,20 @@ class LabControls:
             self.speed = gui.add_slider(
                 "Speed (steps/s)", MIN_SPEED, MAX_SPEED, 0.5, ctx.player.speed
             )
+        with gui.add_folder("Kidnap & drive"):
+            self.kidnap = gui.add_button(
+                "Kidnap the robot",
+                icon=viser.Icon.GHOST,
+                hint="Teleport the true pose to a random free spot; the filters are not told "
+                "and keep running: watch which ones recover",
+            )
+            self.drive = gui.add_button_group(
+                "Drive", tuple(DRIVE), hint="One step by hand: turn, then move ahead (or bump)"
+            )
+            gui.add_markdown(
+                "<small>Driving replaces the rest of the trajectory: the robot waits for the "
+                "next command.</small>"
+            )
         with gui.add_folder("Phases (PF, MKF)"):
             self.phases = gui.add_checkbox(
                 "Phase stepping",
@@ -242,6 +258,8 @@ class LabControls:
         on(self.pick, self._toggle_pick, "on_click")
         on(self.play, ctx.player.toggle, "on_click")
         on(self.stepper, self._step, "on_click")
+        on(self.kidnap, self._kidnap, "on_click")
+        on(self.drive, self._drive, "on_click")
         on(self.time, lambda: s.seek(int(self.time.value)))
         on(self.show_measurement, self._show_layers)
         self.settler = Settler(self._callback)
@@ -277,6 +295,20 @@ class LabControls:
         self.ctx.view.show_measurement = bool(self.show_measurement.value)
         self.ctx.view.show_heatmap = bool(self.show_heatmap.value)
         self.session.refresh()
+
+    def _kidnap(self) -> None:
+        self.ctx.player.pause()
+        self.session.kidnap(random.SystemRandom().randrange(0, MAX_SEED))
+        t = self.session.time
+        self.ctx.notify(
+            "Kidnapped",
+            f"The robot was teleported at step {t}; the filters were not told.",
+            error=False,
+        )
+
+    def _drive(self) -> None:
+        self.ctx.player.pause()
+        self.session.drive(DRIVE[self.drive.value])
 
     def _step(self) -> None:
         self.ctx.player.pause()

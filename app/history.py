@@ -7,7 +7,7 @@ weights and error, so scrubbing back in time is a lookup, never a recomputation.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -33,6 +33,7 @@ class Trajectory:
     measurements: torch.Tensor  # (1, T, k)
     truth: torch.Tensor  # (1, T, 3), states as a tensor for the metrics
     filter_seed: int | None = None  # seed the filters are reset with; None = ``seed``
+    kidnaps: tuple[int, ...] = ()  # steps at which the truth was teleported (kidnapped)
 
     @property
     def steps(self) -> int:
@@ -77,6 +78,49 @@ class Trajectory:
             truth=sims.states,
             filter_seed=filter_seed,
         )
+
+
+def splice(
+    trajectory: Trajectory,
+    t: int,
+    states: np.ndarray,
+    motions: np.ndarray,
+    measurements: np.ndarray,
+    kidnapped: bool = False,
+) -> Trajectory:
+    """The trajectory with everything after step t replaced: ``states`` (n, 3), ``motions``
+    (n, 3) and ``measurements`` (n, k) become steps t + 1 .. t + n (n = T - t; fewer are padded
+    by staying put). Steps 1..t and the seeds are kept, so every filter's history up to t
+    stays valid. ``kidnapped`` marks step t + 1 as a teleport (the motion does not show it)."""
+    steps = trajectory.steps
+    n = steps - t
+    states, motions = np.asarray(states)[:n], np.asarray(motions)[:n]
+    measurements = np.asarray(measurements)[:n]
+    if len(states) < n:  # pad: stay at the last pose, measuring the same
+        pad = n - len(states)
+        states = np.concatenate([states, np.repeat(states[-1:], pad, 0)])
+        motions = np.concatenate([motions, np.zeros((pad, 3))])
+        measurements = np.concatenate([measurements, np.repeat(measurements[-1:], pad, 0)])
+    new_states = np.concatenate([trajectory.states[:t], states]).astype(np.float64)
+    motion = torch.cat(
+        [trajectory.motions[:, :t], torch.as_tensor(motions, dtype=torch.float32)[None]], 1
+    )
+    measurement = torch.cat(
+        [
+            trajectory.measurements[:, :t],
+            torch.as_tensor(measurements, dtype=torch.float32)[None],
+        ],
+        1,
+    )
+    jumps = trajectory.kidnaps + ((t + 1,) if kidnapped else ())
+    return replace(
+        trajectory,
+        states=new_states,
+        motions=motion,
+        measurements=measurement,
+        truth=torch.as_tensor(new_states, dtype=torch.float32)[None],
+        kidnaps=tuple(j for j in jumps if j <= t + 1),
+    )
 
 
 class FilterTrack:
@@ -150,6 +194,25 @@ class FilterTrack:
             picked = self.filter.last_ancestors
             if picked is not None:
                 self.ancestors[i] = picked.cpu().numpy()[: p.shape[0]]
+
+    def retarget(self, trajectory: Trajectory) -> bool:
+        """Continue on a trajectory that agrees with this one up to the recorded horizon (a
+        spliced future); False when steps beyond the splice were already recorded (then the
+        track must be rebuilt)."""
+        if trajectory.steps != self.trajectory.steps:
+            return False
+        same = self.horizon == 0 or bool(
+            torch.equal(
+                trajectory.motions[:, : self.horizon], self.trajectory.motions[:, : self.horizon]
+            )
+            and torch.equal(
+                trajectory.measurements[:, : self.horizon],
+                self.trajectory.measurements[:, : self.horizon],
+            )
+        )
+        if same:
+            self.trajectory = trajectory
+        return same
 
     @property
     def has_phases(self) -> bool:

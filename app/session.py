@@ -19,12 +19,13 @@ import numpy as np
 import torch
 
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.explain import ess, measured_beacons
+from mepfrnn.explain import commanded_step, ess, kidnap_pose, measured_beacons
 from mepfrnn.filters.base import Color
 from mepfrnn.kinds import title
 from mepfrnn.lab.catalog import CheckpointCatalog, CheckpointChoice, WorldCatalog
 from mepfrnn.lab.filters import SlotConfig, default_slots, particle_range
-from mepfrnn.lab.history import FilterTrack, Trajectory
+from mepfrnn.lab.history import FilterTrack, Trajectory, splice
+from mepfrnn.simulate import simulate
 from mepfrnn.specs import build_filter
 from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
@@ -130,6 +131,7 @@ class Session:
         self.trajectory: Trajectory | None = None
         self.time = 1
         self.phase: str | None = None  # phase stepping on: the shown phase of step `time`
+        self.driving = False  # driven by hand: the future is "stay put" until the next command
 
     # --- reading ----------------------------------------------------------------------------
 
@@ -256,6 +258,7 @@ class Session:
                 seed = self.trajectory.seed if self.trajectory is not None else 0
             trajectory = Trajectory.simulate(world, seed, self.sim)  # may raise: commit after
             self.world, self.trajectory, self.time = world, trajectory, 1
+            self.driving = False
             self._fit_checkpoints_to_world()
             if first:  # a new tab shows every filter that has a checkpoint for its world
                 for kind, slot in self.slots.items():
@@ -287,6 +290,7 @@ class Session:
                 heading = np.random.default_rng(seed).uniform(-math.pi, math.pi)
                 start = np.array([x, y, heading])
             self.trajectory = Trajectory.simulate(world, seed, self.sim, start=start)
+            self.driving = False
             self.time = 1
             self._rebuild_all()
             self._emit_slots()
@@ -300,6 +304,7 @@ class Session:
             if trajectory.steps < 1:
                 raise MepfrnnError("the trajectory has no steps")
             self.trajectory = trajectory
+            self.driving = False
             self.time = int(min(max(int(time), 1), trajectory.steps))
             self._rebuild_all()
             self._emit_slots()
@@ -401,6 +406,65 @@ class Session:
             self._emit_slots()
             self._emit_frame()
 
+    def kidnap(self, seed: int) -> None:
+        """Kidnap the object: after the shown step t it is teleported to a random free pose
+        (from ``seed``, away from where it is) and goes on from there; the filters are not
+        told (the motion of step t + 1 is the move from the new pose) and keep running. Shows
+        step t + 1, where the truth has jumped."""
+        with self.lock:
+            world, traj, t = self._require()
+            if t >= traj.steps:
+                raise MepfrnnError("this is the last step: step back to kidnap the robot")
+            pose = kidnap_pose(world, seed, traj.states[t - 1])
+            rest = self.sim.model_copy(update={"steps": traj.steps - t})
+            sims = simulate(world, 1, rest, seed=seed, start=torch.as_tensor(pose))
+            self.driving = False
+            self._continue(
+                splice(
+                    traj,
+                    t,
+                    sims.states[0].numpy(),
+                    sims.motions[0].numpy(),
+                    sims.measurements[0].numpy(),
+                    kidnapped=True,
+                )
+            )
+
+    def drive(self, turn: float) -> None:
+        """One step driven by hand from the shown step: turn by ``turn`` radians, then move
+        one step ahead (or bump into the wall). The rest of the trajectory is to stay put
+        until the next command; the filters follow step by step."""
+        with self.lock:
+            world, traj, t = self._require()
+            if t >= traj.steps:
+                raise MepfrnnError(
+                    f"the trajectory ends at step {traj.steps}: start a new one to drive on"
+                )
+            if not math.isfinite(turn):
+                raise MepfrnnError("the turn must be a finite angle")
+            pose, motion, measurement = commanded_step(
+                world,
+                self.sim,
+                traj.states[t - 1],
+                turn,
+                seed=(traj.seed * 1_000_003 + t) % MAX_SEED,
+            )
+            self.driving = True
+            self._continue(splice(traj, t, pose[None], motion[None], measurement[None]))
+
+    def _continue(self, trajectory: Trajectory) -> None:
+        """Show a trajectory spliced after the shown step, at the next step: tracks that did
+        not record past the splice go on, the others are replayed."""
+        self.trajectory = trajectory
+        for kind, track in list(self.tracks.items()):
+            if not track.retarget(trajectory):
+                self._rebuild_reporting(kind)
+        self.time += 1
+        if self.phase is not None:
+            self.phase = "predict"
+        self._emit_slots()
+        self._emit_frame()
+
     def refresh(self) -> None:
         """Draw the current step again (a view option changed, nothing in the session)."""
         with self.lock:
@@ -450,6 +514,8 @@ class Session:
         """Record one more step of the filter that is furthest behind; False when all are
         complete. Run when idle, so scrubbing forward finds the history ready."""
         with self.lock:
+            if self.driving:  # the future is only a placeholder until the next command
+                return False
             behind = [t for t in self.tracks.values() if not t.complete]
             if not behind:
                 return False

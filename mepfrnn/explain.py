@@ -12,7 +12,8 @@ import numpy as np
 import torch
 
 from mepfrnn.filters.resampling import effective_sample_size
-from mepfrnn.ssm import RangeLikelihood
+from mepfrnn.geometry import wrap_angle
+from mepfrnn.ssm import LocalizationModel, RangeLikelihood, SimConfig
 from mepfrnn.world import World
 
 
@@ -80,4 +81,55 @@ def likelihood_map(
     return value.reshape(len(ys), len(xs))
 
 
-__all__ = ["WEIGHT_BINS", "ess", "likelihood_map", "measured_beacons", "weight_histogram"]
+def kidnap_pose(
+    world: World, seed: int, away_from: np.ndarray, min_distance: float = 3.0
+) -> np.ndarray:
+    """Where a kidnapped object is put: a pose (3,) uniform over free space with uniform
+    heading, reproducible from ``seed``, at least ``min_distance`` from ``away_from`` (2,)
+    when the map allows it (else the farthest of the candidates drawn)."""
+    tensors = world.tensors()
+    generator = torch.Generator().manual_seed(int(seed))
+    xy = tensors.sample_free(64, generator).numpy().astype(np.float64)
+    heading = float(torch.rand((), generator=generator)) * 2 * np.pi - np.pi
+    distance = np.linalg.norm(xy - np.asarray(away_from, dtype=np.float64)[:2], axis=1)
+    far = np.nonzero(distance >= min_distance)[0]
+    pick = int(far[0]) if len(far) else int(np.argmax(distance))
+    return np.array([xy[pick, 0], xy[pick, 1], heading])
+
+
+def commanded_step(
+    world: World, sim: SimConfig, pose: np.ndarray, turn: float, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step driven by hand: the object turns by ``turn`` (radians) and moves ``sim.speed``
+    along its new heading, or stays put when that move would end in an obstacle or outside
+    the world (it bumps, and its heading still turns). Returns the new pose (3,), the motion
+    the filters get (dx, dy, dheading) (3,) and the measurement there (k,), whose noise is
+    drawn from ``seed`` as the simulator draws it."""
+    tensors = world.tensors()
+    model = LocalizationModel(tensors, sim)
+    x, y, heading = (float(v) for v in pose[:3])
+    new_heading = float(wrap_angle(torch.tensor(heading + float(turn))))
+    target = torch.tensor(
+        [[x + sim.speed * np.cos(new_heading), y + sim.speed * np.sin(new_heading)]],
+        dtype=torch.float32,
+    )
+    if not bool(tensors.is_free(target)[0]):
+        target = torch.tensor([[x, y]], dtype=torch.float32)
+    generator = torch.Generator().manual_seed(int(seed))
+    measurement = model.observe(model.ranges(target), generator)[0].numpy()
+    new_xy = target[0].numpy().astype(np.float64)
+    motion = np.array(
+        [new_xy[0] - x, new_xy[1] - y, float(wrap_angle(torch.tensor(new_heading - heading)))]
+    )
+    return np.array([new_xy[0], new_xy[1], new_heading]), motion, measurement.astype(np.float64)
+
+
+__all__ = [
+    "WEIGHT_BINS",
+    "commanded_step",
+    "ess",
+    "kidnap_pose",
+    "likelihood_map",
+    "measured_beacons",
+    "weight_histogram",
+]

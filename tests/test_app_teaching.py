@@ -378,3 +378,57 @@ def test_resampling_scheme_and_ess_threshold_are_controls(browser: Browser) -> N
     controls.phases.value = False
     controls.ess_threshold["pf"].value = 1.0  # every step again
     assert s.slots["pf"].ess_threshold is None
+
+
+def test_kidnapping_teleports_the_truth_and_the_filters_keep_running(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    s = tab.session
+    controls.time.value = 10
+    before = s.trajectory
+    estimates = {k: t.estimates[:10].copy() for k, t in s.tracks.items()}
+    controls.kidnap.value = True
+    after = s.trajectory
+    assert s.time == 11 and after.kidnaps == (11,)
+    np.testing.assert_array_equal(after.states[:10], before.states[:10])
+    jump = np.linalg.norm(after.states[10, :2] - after.states[9, :2])
+    assert jump > 2.5  # teleported ...
+    told = float(np.linalg.norm(after.motions[0, 10, :2].numpy()))
+    assert told <= s.sim.speed + s.sim.speed_noise + 1e-5  # ... but the motion does not say so
+    assert set(s.tracks) == set(estimates)  # every filter keeps running
+    for kind, track in s.tracks.items():
+        np.testing.assert_array_equal(track.estimates[:10], estimates[kind])
+        assert track.horizon >= 11 and track.trajectory is after
+    np.testing.assert_allclose(
+        node(tab, "/truth/pose").position[:2], after.states[10, :2], atol=1e-5
+    )
+    assert "Kidnapped" in tab.notices[-1].title
+    controls.time.value = s.steps
+    controls.kidnap.value = True  # nothing follows the last step
+    assert "last step" in last_notice(tab)
+
+
+def test_driving_by_hand_moves_the_truth_step_by_step(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    s = tab.session
+    controls.time.value = 5
+    tracks = dict(s.tracks)
+    for label, turn in (("↑ Ahead", 0.0), ("↶ Left", 30.0), ("↷ Right", -30.0)):
+        t = s.time
+        pose = s.trajectory.states[t - 1].copy()
+        controls.drive.value = label
+        assert s.time == t + 1 and s.driving
+        new = s.trajectory.states[t]
+        step = np.linalg.norm(new[:2] - pose[:2])
+        heading = np.degrees(np.angle(np.exp(1j * (new[2] - pose[2]))))
+        assert abs(heading - turn) < 1e-3, (label, heading)
+        assert step == pytest.approx(s.sim.speed, abs=1e-5) or step < 1e-6  # moved or bumped
+        np.testing.assert_allclose(
+            s.trajectory.motions[0, t, :2].numpy(), new[:2] - pose[:2], atol=1e-5
+        )
+    # The filters followed step by step (no rebuild, no replay) and nothing ran ahead.
+    assert all(s.tracks[k] is tracks[k] for k in tracks)
+    assert all(track.horizon == s.time for track in s.tracks.values())
+    assert not s.prefetch()
+    controls.seed.value = "3"
+    controls.new.value = True  # a new trajectory ends driving
+    assert not s.driving

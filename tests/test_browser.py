@@ -18,6 +18,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 from lab_client import wait_for
 from PIL import Image
@@ -354,3 +355,19 @@ def test_phase_stepping_in_the_page(chromium: Path, lab: Lab, tmp_path: Path) ->
         _close_notifications(page)
         OUTPUT.mkdir(exist_ok=True)
         page.screenshot(path=str(OUTPUT / "phases.png"))
+
+
+def test_kidnap_and_drive_from_the_page(chromium: Path, lab: Lab, tmp_path: Path) -> None:
+    with open_page(chromium, lab, tmp_path / "profile", 1600, 1000) as (page, tab, _):
+        start = tab.session.trajectory.states[0].copy()
+        page.get_by_role("button", name="Kidnap the robot").first.click()
+        assert wait_for(lambda: tab.session.trajectory.kidnaps == (2,), timeout=10)
+        page.get_by_text("the filters were not told").first.wait_for(timeout=10_000)
+        page.wait_for_function("() => /step\\s*2\\s*\\/\\s*100/.test(document.body.innerText)")
+        moved = tab.session.trajectory.states[1]
+        assert np.linalg.norm(moved[:2] - start[:2]) > 2.5
+        page.get_by_role("button", name="↑ Ahead").first.click()
+        assert wait_for(lambda: tab.session.time == 3 and tab.session.driving, timeout=10)
+        page.get_by_role("button", name="↶ Left").first.click()
+        assert wait_for(lambda: tab.session.time == 4, timeout=10)
+        page.wait_for_function("() => /step\\s*4\\s*\\/\\s*100/.test(document.body.innerText)")

@@ -80,3 +80,28 @@ def test_a_particle_filter_reports_its_ancestors_and_takes_a_resampling_choice()
         assert "resampling" in str(error)
     else:
         raise AssertionError("an unknown scheme was accepted")
+
+
+def test_kidnap_poses_and_commanded_steps() -> None:
+    from mepfrnn.explain import commanded_step, kidnap_pose
+
+    world = get_world("world10")
+    tensors = world.tensors()
+    here = np.array([1.5, 1.5])
+    for seed in range(20):
+        pose = kidnap_pose(world, seed, here)
+        assert bool(tensors.is_free(torch.tensor([pose[:2]], dtype=torch.float32))[0])
+        assert np.linalg.norm(pose[:2] - here) >= 3.0 and -np.pi <= pose[2] <= np.pi
+    np.testing.assert_array_equal(kidnap_pose(world, 4, here), kidnap_pose(world, 4, here))
+    sim = SimConfig()
+    pose, motion, measurement = commanded_step(world, sim, np.array([0.5, 0.5, 0.0]), 0.5, 1)
+    np.testing.assert_allclose(
+        pose[:2], [0.5 + 0.2 * np.cos(0.5), 0.5 + 0.2 * np.sin(0.5)], atol=1e-6
+    )
+    np.testing.assert_allclose(motion, [pose[0] - 0.5, pose[1] - 0.5, 0.5], atol=1e-6)
+    _, distances = measured_beacons(world, pose[:2], 5)
+    assert np.all(np.abs(measurement - distances) <= 0.1 + 1e-5)
+    # Into the border: it stays put, and only turns.
+    pose, motion, _ = commanded_step(world, sim, np.array([0.1, 0.5, np.pi]), 0.0, 1)
+    np.testing.assert_allclose(pose[:2], [0.1, 0.5], atol=1e-6)
+    assert np.abs(motion[:2]).max() < 1e-6
