@@ -30,6 +30,7 @@ from mepfrnn.lab.legend import LegendFilter, legend_html
 from mepfrnn.lab.panels import PanelContext
 from mepfrnn.lab.playback import MAX_SPEED, MIN_SPEED
 from mepfrnn.lab.plots import ErrorPlot, EssPlot, css
+from mepfrnn.lab.scene import Layers
 from mepfrnn.lab.session import MAX_SEED, RESAMPLING_SCHEMES, Frame, parse_seed
 from mepfrnn.world import World
 
@@ -218,6 +219,17 @@ class LabControls:
                 hint="Lines from the true pose to the beacons measured now, with the noisy "
                 "ranges the filters are given",
             )
+            self.show_paths = gui.add_checkbox("Estimated paths", True)
+            self.show_clouds = gui.add_checkbox("Particle clouds", True)
+            self.show_estimates = gui.add_checkbox("Estimates", True)
+            self.trail = gui.add_slider(
+                "Trail (steps)",
+                0,
+                100,
+                5,
+                0,
+                hint="Show only the last steps of every path (0: the whole path)",
+            )
             self.show_heatmap = gui.add_checkbox(
                 "Likelihood heat map",
                 ctx.view.show_heatmap,
@@ -275,6 +287,9 @@ class LabControls:
                 ),
             )
         on(self.show_heatmap, self._show_layers)
+        for handle in (self.show_paths, self.show_clouds, self.show_estimates):
+            on(handle, self._show_layers)
+        on(self.trail, self._show_layers)
         self.settler.watch(self.speed, lambda v: ctx.player.set_speed(float(v)))  # type: ignore[arg-type]
         for kind, w in self.slots.items():
             on(w.toggle, lambda k=kind, w=w: s.configure(k, enabled=w.toggle.value))
@@ -294,6 +309,15 @@ class LabControls:
         """A show/hide option changed: tell the scene and draw the step again."""
         self.ctx.view.show_measurement = bool(self.show_measurement.value)
         self.ctx.view.show_heatmap = bool(self.show_heatmap.value)
+        trail = self.trail.value
+        if not (isinstance(trail, (int, float)) and math.isfinite(trail) and trail >= 0):
+            raise MepfrnnError(f"the trail must be a number of steps, not {trail}")
+        self.ctx.view.layers = Layers(
+            paths=bool(self.show_paths.value),
+            clouds=bool(self.show_clouds.value),
+            estimates=bool(self.show_estimates.value),
+            trail=int(trail),
+        )
         self.session.refresh()
 
     def _kidnap(self) -> None:
@@ -473,7 +497,11 @@ class LabControls:
             return
         self._legend_frame = frame
         filters = tuple(
-            LegendFilter(f.name, tuple(int(c) for c in f.color[:3]), f.particles is not None)
+            LegendFilter(
+                f.name,
+                tuple(int(c) for c in f.color[:3]),
+                f.particles is not None and self.ctx.view.layers.clouds,
+            )
             for f in frame.filters
         )
         twins = self.ctx.scene.get_handle_by_name(TWINS_NODE) is not None

@@ -97,6 +97,22 @@ def weight_glyphs(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return scale.astype(np.float32), opacity.astype(np.float32)
 
 
+@dataclass
+class Layers:
+    """What the scene shows (the Lab tab's Show folder): estimated paths, particle clouds and
+    estimate markers separately, and the trail: the last ``trail`` steps of every path (0:
+    the whole path so far)."""
+
+    paths: bool = True
+    clouds: bool = True
+    estimates: bool = True
+    trail: int = 0
+
+    def trail_of(self, path: np.ndarray) -> np.ndarray:
+        """The part of a path (n, 2) the trail shows: its last ``trail`` + 1 points."""
+        return path if self.trail <= 0 else path[-(self.trail + 1) :]
+
+
 class _Marker:
     """An oriented arrow with a white halo: one frame node moved per step."""
 
@@ -160,10 +176,14 @@ class _FilterNodes:
         # The marker sits under its own cloud: a tight cloud stays visible on top of it.
         self.marker = _Marker(scene, f"{self.root}/estimate", color, style.marker, self.z - 0.01)
 
-    def draw(self, f: FilterFrame) -> None:
-        self.path.points = polyline_segments(f.path, self.z)
+    def draw(self, f: FilterFrame, layers: Layers | None = None) -> None:
+        layers = layers or Layers()
+        self.path.visible = layers.paths
+        if layers.paths:
+            self.path.points = polyline_segments(layers.trail_of(f.path), self.z)
+        self.marker.frame.visible = layers.estimates
         self.marker.move(f.estimate)
-        if f.particles is None or f.weights is None:
+        if f.particles is None or f.weights is None or not layers.clouds:
             if self.cloud is not None:
                 self.cloud.remove()
                 self.cloud, self.cloud_size = None, -1
@@ -207,6 +227,7 @@ class SceneView:
     def __init__(self, scene: viser.SceneApi) -> None:
         self.scene = scene
         self.show_measurement = True  # draw the lines to the measured beacons
+        self.layers = Layers()
         self.show_heatmap = False  # the likelihood of the current measurement on the floor
         self._heat: viser.ImageHandle | None = None
         self.measurement_shown = False  # they are drawn now (for the legend)
@@ -295,7 +316,7 @@ class SceneView:
             self.show_world(frame.world)
         assert self._truth_path is not None and self._truth_marker is not None
         z = WALL_HEIGHT + 0.1
-        self._truth_path.points = polyline_segments(frame.true_path, z)
+        self._truth_path.points = polyline_segments(self.layers.trail_of(frame.true_path), z)
         self._truth_marker.move(frame.true_pose)
         shown = {f.slot for f in frame.filters}
         for kind in [k for k in self._filters if k not in shown]:
@@ -309,7 +330,7 @@ class SceneView:
                     nodes.remove()
                 nodes = _FilterNodes(self.scene, f.slot, tuple(f.color), self.style, layer)
                 self._filters[f.slot] = nodes
-            nodes.draw(f)
+            nodes.draw(f, self.layers)
 
     def _draw_measurement(self, frame: Frame) -> None:
         """Lines from the true pose to the beacons measured at this step, each labelled with

@@ -190,9 +190,10 @@ class SymmetryPanel(Panel):
         self.modes_now: dict[str, Modes] = {}  # the modes drawn at the current step
         self._syncing = False
         with gui.add_folder("Twins of the true pose"):
+            # Off by default: on a first look the ghosts read as extra robots (issue 12).
             self.ghosts = gui.add_checkbox(
                 "Twin ghosts",
-                True,
+                False,
                 hint="Translucent arrows where the world looks the same as at the true pose",
             )
             self.twin_info = gui.add_markdown("")

@@ -91,6 +91,8 @@ def test_ghost_markers_are_the_d4_twins_of_the_true_pose(browser: Browser) -> No
     tab, panel = browser.tab, symmetry_panel(browser)
     world = tab.session.world
     assert world is not None and world.name == "world10"
+    assert TWINS not in names(tab)  # off by default: they look like extra robots
+    panel.ghosts.value = True
     counts = []
     for t in (1, 12, 33):
         tab.controls.time.value = t
@@ -121,6 +123,7 @@ def test_ghost_markers_are_the_d4_twins_of_the_true_pose(browser: Browser) -> No
 
 def test_no_ghosts_in_the_labyrinth_and_fainter_local_ones_in_world18(browser: Browser) -> None:
     tab, panel = browser.tab, symmetry_panel(browser)
+    panel.ghosts.value = True
     tab.controls.world.value = "labyrinth"
     assert tab.session.world.name == "labyrinth"
     for t in (1, 20):

@@ -432,3 +432,30 @@ def test_driving_by_hand_moves_the_truth_step_by_step(browser: Browser) -> None:
     controls.seed.value = "3"
     controls.new.value = True  # a new trajectory ends driving
     assert not s.driving
+
+
+def test_paths_clouds_and_estimates_hide_separately_and_trails_shorten(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    controls.time.value = 30
+    assert node(tab, "/filters/pf/path").visible and node(tab, "/filters/pf/estimate").visible
+    controls.show_clouds.value = False
+    assert tab.client.scene.get_handle_by_name("/filters/pf/cloud") is None
+    assert node(tab, "/filters/pf/path").visible  # the others stay
+    assert "particle <b>size</b>" not in controls.legend.content
+    controls.show_paths.value = False
+    assert not node(tab, "/filters/pf/path").visible
+    assert node(tab, "/filters/pf/estimate").visible
+    controls.show_estimates.value = False
+    assert not node(tab, "/filters/pf/estimate").visible
+    for handle in (controls.show_clouds, controls.show_paths, controls.show_estimates):
+        handle.value = True
+    assert node(tab, "/filters/pf/cloud") is not None and node(tab, "/filters/pf/path").visible
+    assert len(node(tab, "/truth/path").points) == 30  # the start and 30 steps: 30 segments
+    controls.trail.value = 10
+    assert len(node(tab, "/truth/path").points) == 10
+    assert len(node(tab, "/filters/pf/path").points) == 10
+    np.testing.assert_allclose(
+        node(tab, "/truth/path").points[-1, 1, :2], tab.session.trajectory.states[29, :2], atol=1e-5
+    )
+    controls.trail.value = 0
+    assert len(node(tab, "/truth/path").points) == 30

@@ -371,3 +371,39 @@ def test_kidnap_and_drive_from_the_page(chromium: Path, lab: Lab, tmp_path: Path
         page.get_by_role("button", name="↶ Left").first.click()
         assert wait_for(lambda: tab.session.time == 4, timeout=10)
         page.wait_for_function("() => /step\\s*4\\s*\\/\\s*100/.test(document.body.innerText)")
+
+
+def _orange_pixels(png: bytes) -> int:
+    """Pixels of the PF's orange (230, 126, 34), opaque or blended: red well above green, green
+    well below red (beacon yellow has green near red), blue lowest."""
+    import numpy as np
+
+    x = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    r, g, b = x[..., 0], x[..., 1], x[..., 2]
+    return int(((r - b > 50) & (g < 0.88 * r) & (g > b) & (b > 25)).sum())
+
+
+def test_clouds_hide_from_the_show_folder(chromium: Path, lab: Lab, tmp_path: Path) -> None:
+    with open_page(chromium, lab, tmp_path / "profile", 1600, 1000) as (page, tab, _):
+        _close_notifications(page)
+        with tab.session.lock:
+            for handle in (
+                tab.controls.show_measurement,
+                tab.controls.show_estimates,
+                tab.controls.show_paths,
+                tab.controls.slots["mkf"].toggle,
+            ):
+                handle.value = False
+            tab.controls.slots["pf"].particles.value = 2000
+            tab.controls.world.value = "world10"  # small: big glyphs
+        time.sleep(2.0)
+        _close_notifications(page)
+        time.sleep(0.5)
+        canvas = page.locator("canvas").first
+        shown = _orange_pixels(canvas.screenshot())
+        page.get_by_text("Particle clouds", exact=True).first.click()
+        assert wait_for(lambda: not tab.controls.show_clouds.value, timeout=10)
+        assert tab.client.scene.get_handle_by_name("/filters/pf/cloud") is None
+        time.sleep(2.0)
+        hidden = _orange_pixels(canvas.screenshot())
+        assert shown > 100 and hidden < shown / 4, (shown, hidden)
