@@ -253,6 +253,11 @@ class FilterTrack:
         """MSE_c over steps 1..t (the paper's metric on the prefix)."""
         return float(mse_c(self._estimates_t[:, :t], self.trajectory.truth[:, :t]))
 
+    @property
+    def error_max(self) -> float:
+        """The largest xy error recorded so far (steps 1..horizon)."""
+        return float(np.sqrt(self.sq_errors[: max(self.horizon, 1)].max()))
+
     def errors(self, t: int) -> np.ndarray:
         """Euclidean xy errors of steps 1..t."""
         return np.sqrt(self.sq_errors[:t])

@@ -53,6 +53,7 @@ class FilterFrame:
     error: float  # xy error now
     mse: float  # MSE_c over steps 1..t
     errors: np.ndarray  # (t,) xy error of steps 1..t
+    error_max: float = math.nan  # the largest xy error recorded so far in the whole run
     source: str = ""  # what it runs: the checkpoint (relative to the catalog root), or ""
     ess: float = math.nan  # effective sample size of the weights drawn
     ess_path: np.ndarray | None = None  # (t,) effective sample size after steps 1..t
@@ -216,6 +217,7 @@ class Session:
                         mse=track.running_mse(t),
                         errors=track.errors(t),
                         source=self.checkpoint_source(kind),
+                        error_max=track.error_max,
                         ess=math.nan if cloud is None else ess(cloud[1]),
                         ess_path=None if cloud is None else track.ess[:t],
                         phased=phased,

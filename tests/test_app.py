@@ -170,8 +170,10 @@ def test_stepping_moves_truth_estimates_and_clouds(browser: Browser) -> None:
         assert len(after[f"{kind}/path"]) == 5  # 6 estimates joined by 5 segments
     # Live numbers and the error plot follow: one row and one series per filter, t points.
     plot = controls.plot.handle
-    assert plot is not None and len(plot.data) == len(tab.session.tracks) + 1
-    assert all(len(series) == 6 for series in plot.data)
+    # x, one series per filter, and the "now" marker; the shown step appears twice on x
+    # (the marker's vertical segment), so each series has t + 1 points.
+    assert plot is not None and len(plot.data) == len(tab.session.tracks) + 2
+    assert all(len(series) == 7 for series in plot.data)
     assert "step <b>6</b>" in controls.numbers.content
     for track in tab.session.tracks.values():
         assert f"{track.running_mse(6):.3f}" in controls.numbers.content

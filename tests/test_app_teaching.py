@@ -459,3 +459,30 @@ def test_paths_clouds_and_estimates_hide_separately_and_trails_shorten(browser: 
     )
     controls.trail.value = 0
     assert len(node(tab, "/truth/path").points) == 30
+
+
+def test_the_error_plot_has_labels_a_now_marker_and_a_stable_range(browser: Browser) -> None:
+    from mepfrnn.lab.plots import TrainingPlot, nice_ceiling
+
+    tab, controls = browser.tab, browser.tab.controls
+    s = tab.session
+    controls.time.value = s.steps  # the whole run recorded
+    top = controls.plot.handle.scales["y"]["range"]
+    for t in (50, 7):
+        controls.time.value = t
+        plot = controls.plot.handle
+        assert plot.scales["y"]["range"] == top  # the same axis while scrubbing
+        x, now = plot.data[0], plot.data[-1]
+        assert x[-1] == x[-2] == t and (now[-2], now[-1]) == (0.0, top[1])
+        assert np.isnan(now[:-2]).all()
+        assert [a["label"] for a in plot.axes] == ["step", "xy error (world units)"]
+    largest = max(float(np.sqrt(tr.sq_errors.max())) for tr in s.tracks.values())
+    assert top == (0.0, nice_ceiling(largest)) and top[1] >= largest
+    assert [nice_ceiling(v) for v in (0.3, 1.0, 3.1, 7.0, 42.0)] == [0.5, 1.0, 5.0, 10.0, 50.0]
+    # The training plot: loss and validation MSE_c on their own axes, whole-number epochs.
+    chart = TrainingPlot(tab.client.gui, tab.training.follow_folder, order=99.0, height=100)
+    chart.update(np.array([1.0, 2.0]), np.array([0.5, 0.4]), np.array([30.0, 20.0]), "job")
+    assert [series.get("scale") for series in chart.handle.series[1:]] == ["loss", "mse"]
+    assert chart.handle.axes[0]["incrs"][0] == 1.0
+    assert {a.get("scale") for a in chart.handle.axes[1:]} == {"loss", "mse"}
+    chart.remove()
