@@ -39,8 +39,16 @@ class WorldCatalog:
     ``min_beacons`` (the lab passes ``SimConfig.num_beacons``): a world with fewer beacons than
     one measurement needs is refused like an invalid file (no filter could run on it)."""
 
-    def __init__(self, directory: Path, min_beacons: int = 0) -> None:
+    def __init__(
+        self, directory: Path, min_beacons: int = 0, read_only: tuple[Path, ...] = ()
+    ) -> None:
+        #: Where uploads and saved worlds are written (the user's folder).
         self.directory = Path(directory).resolve()
+        #: Further folders listed but never written (the shipped worlds of an installed
+        #: mepfrnn); a world of the same name in ``directory`` wins.
+        self.read_only = tuple(
+            d for d in (Path(p).resolve() for p in read_only) if d != self.directory
+        )
         self.min_beacons = int(min_beacons)
         self._lock = threading.Lock()
         self._entries: dict[str, WorldEntry] = {}
@@ -50,12 +58,16 @@ class WorldCatalog:
     def rescan(self) -> bool:
         """Re-read changed files; True when anything changed since the last scan."""
         paths: dict[str, Path] = {}
-        if self.directory.is_dir():
-            for path in sorted(self.directory.iterdir()):
+        for directory in (*self.read_only, self.directory):
+            if not directory.is_dir():
+                continue
+            found: dict[str, Path] = {}
+            for path in sorted(directory.iterdir()):
                 if path.suffix.lower() in WORLD_SUFFIXES and path.is_file():
                     # A JSON file wins over a CSV grid of the same name.
-                    if path.stem not in paths or path.suffix.lower() == ".json":
-                        paths[path.stem] = path
+                    if path.stem not in found or path.suffix.lower() == ".json":
+                        found[path.stem] = path
+            paths.update(found)  # the user's folder comes last and wins
         with self._lock:
             entries: dict[str, WorldEntry] = {}
             for name, path in paths.items():
@@ -172,8 +184,10 @@ class CheckpointChoice:
         """``<dir> · MSE_c 0.123`` (and the world it was trained on when that differs)."""
         try:
             where = str(self.path.relative_to(root))
-        except ValueError:
-            where = self.path.name
+        except ValueError:  # a read-only root (the shipped checkpoints): below its folder
+            parts = self.path.parts
+            top = max((i for i, p in enumerate(parts) if p == "checkpoints"), default=None)
+            where = "/".join(parts[top + 1 :]) if top is not None else self.path.name
         score = "" if self.val_mse_c is None else f" · MSE_c {self.val_mse_c:.3f}"
         other = (
             f" · trained on {self.world_name}"
@@ -201,8 +215,13 @@ class CheckpointCatalog:
     whose manifest reads but whose weights do not load is listed nowhere; :meth:`errors` gives
     its one-line reason, so the app can announce it."""
 
-    def __init__(self, root: Path) -> None:
+    def __init__(self, root: Path, read_only: tuple[Path, ...] = ()) -> None:
+        #: Where the lab's training jobs write (the user's folder).
         self.root = Path(root)
+        #: Further folders whose checkpoints are listed but never written (the shipped ones).
+        self.read_only = tuple(
+            Path(p) for p in read_only if Path(p).resolve() != self.root.resolve()
+        )
         self._lock = threading.Lock()
         self._stamp: tuple[Any, ...] | None = None
         self._fits: dict[str, list[CheckpointChoice]] = {}  # by world fingerprint
@@ -238,6 +257,19 @@ class CheckpointCatalog:
             self._checked[directory] = (stamp, error)
         return error
 
+    def roots(self) -> tuple[Path, ...]:
+        """Every folder searched: the user's first, then the read-only ones."""
+        return (self.root, *self.read_only)
+
+    def _find(self, world: World | None = None) -> list[Any]:
+        infos: list[Any] = []
+        for root in self.roots():
+            try:
+                infos += find_checkpoints(root, world)
+            except (MepfrnnError, OSError):
+                continue
+        return infos
+
     def errors(self) -> dict[Path, str]:
         """Checkpoints whose manifest reads but whose weights do not load, with the reason."""
         with self._lock:
@@ -246,10 +278,12 @@ class CheckpointCatalog:
     def _dir_stamp(self) -> tuple[Any, ...]:
         """Cheap change detector: every manifest and weights file below the root, with its
         size and mtime."""
-        if not self.root.is_dir():
-            return ()
+        files = []
+        for root in self.roots():
+            if root.is_dir():
+                files += [*root.rglob("manifest.json"), *root.rglob("weights.pt")]
         stamp = []
-        for path in sorted([*self.root.rglob("manifest.json"), *self.root.rglob("weights.pt")]):
+        for path in sorted(files):
             try:
                 stat = path.stat()
             except OSError:
@@ -267,10 +301,7 @@ class CheckpointCatalog:
             self._stamp = stamp
             self._fits.clear()
         if changed:  # load what is new or changed now, so errors() is complete
-            try:
-                infos = find_checkpoints(self.root)
-            except (MepfrnnError, OSError):
-                infos = []
+            infos = self._find()
             present = {Path(info.path) for info in infos}
             for path in present:
                 self._broken(path)
@@ -288,10 +319,7 @@ class CheckpointCatalog:
         with self._lock:
             choices = self._fits.get(key)
         if choices is None:
-            try:
-                infos = find_checkpoints(self.root, world)
-            except (MepfrnnError, OSError):
-                infos = []
+            infos = self._find(world)
             choices = sorted(
                 (_choice(info) for info in infos if self._broken(Path(info.path)) is None),
                 key=lambda c: (

@@ -18,8 +18,12 @@ class LabConfig:
 
     host: str = "127.0.0.1"
     port: int = 8080
-    worlds_dir: Path = WORLDS_DIR
-    checkpoints_dir: Path = Path("checkpoints")
+    worlds_dir: Path = WORLDS_DIR  # listed, and where uploads and saved worlds go
+    checkpoints_dir: Path = Path("checkpoints")  # listed, and where training jobs write
+    # Listed but never written: the shipped worlds and checkpoints of an installed mepfrnn
+    # (``mepfrnn serve`` adds them when its folders are left at their defaults; mepfrnn.paths).
+    read_only_worlds: tuple[Path, ...] = ()
+    read_only_checkpoints: tuple[Path, ...] = ()
     logs_dir: Path = Path("runs") / "lab-jobs"
     data_dir: Path = Path("data")  # simulated data sets of training jobs (cached)
     sim: SimConfig = field(default_factory=SimConfig)

@@ -39,12 +39,18 @@ class Lab:
 
     def __init__(self, config: LabConfig | None = None) -> None:
         self.config = config or LabConfig()
-        if not self.config.worlds_dir.is_dir():
+        if not self.config.worlds_dir.is_dir() and not self.config.read_only_worlds:
             raise MepfrnnError(f"worlds folder not found: {self.config.worlds_dir}")
-        self.worlds = WorldCatalog(self.config.worlds_dir, min_beacons=self.config.sim.num_beacons)
+        self.worlds = WorldCatalog(
+            self.config.worlds_dir,
+            min_beacons=self.config.sim.num_beacons,
+            read_only=self.config.read_only_worlds,
+        )
         if not self.worlds.names():
             raise MepfrnnError(f"no valid world file in {self.config.worlds_dir}")
-        self.checkpoints = CheckpointCatalog(self.config.checkpoints_dir)
+        self.checkpoints = CheckpointCatalog(
+            self.config.checkpoints_dir, read_only=self.config.read_only_checkpoints
+        )
         self.jobs = JobManager(
             self.config.checkpoints_dir,
             self.config.logs_dir,

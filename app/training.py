@@ -26,9 +26,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.kinds import title
 from mepfrnn.lab.text import counted
+from mepfrnn.paths import REPO_DIR, is_installed
 from mepfrnn.train import EpochMetrics
-
-REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
 class JobState(str, Enum):
@@ -171,6 +170,8 @@ class JobManager:
         self.checkpoints_root = Path(checkpoints_root).resolve()
         self.logs_dir = Path(logs_dir).resolve()
         self.data_dir = Path(data_dir).resolve()
+        #: The jobs' working folder: the server's (the work root), never the installed package.
+        self.work_dir = Path.cwd()
         self.python = python
         self.max_running = max_running
         self.threads = threads  # torch threads per job: keep the app responsive on few cores
@@ -237,9 +238,10 @@ class JobManager:
             stdout_path = self.logs_dir / f"job-{job_id}-{out_dir.name}.stdout.log"
             stderr_path = self.logs_dir / f"job-{job_id}-{out_dir.name}.stderr.log"
             env = dict(os.environ)
-            env["PYTHONPATH"] = os.pathsep.join(
-                [str(REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])]
-            )
+            if not is_installed():  # a clone: the job imports this very checkout
+                env["PYTHONPATH"] = os.pathsep.join(
+                    [str(REPO_DIR), *filter(None, [env.get("PYTHONPATH")])]
+                )
             env.setdefault("PYTHONUNBUFFERED", "1")
             job = TrainingJob(job_id, request, out_dir, stdout_path, stderr_path, None)
             try:
@@ -249,7 +251,7 @@ class JobManager:
                         stdout=out,
                         stderr=err,
                         stdin=subprocess.DEVNULL,
-                        cwd=REPO_ROOT,
+                        cwd=self.work_dir,
                         env=env,
                         start_new_session=True,
                     )

@@ -32,6 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from mepfrnn.atomic import atomic_write
 from mepfrnn.errors import MepfrnnError, describe_validation_error
+from mepfrnn.paths import is_installed
 from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, world_from_json
 
@@ -169,7 +170,10 @@ def model_class(kind: str) -> type[NeuralModel]:
 
 
 def git_commit() -> str:
-    """The project's ``git rev-parse HEAD``, or 'unknown' outside a git checkout."""
+    """The project's ``git rev-parse HEAD``, or 'unknown' outside a git checkout (an installed
+    wheel says 'unknown' too: the folder around site-packages may be some other repository)."""
+    if is_installed():
+        return "unknown"
     try:
         result = subprocess.run(
             ["git", "rev-parse", "HEAD"],

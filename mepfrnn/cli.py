@@ -15,6 +15,7 @@ import sys
 from typing import NoReturn
 
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.paths import work_root
 
 COMMANDS = [
     "worlds",
@@ -50,10 +51,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        work_root()  # refuse to run (and write) inside the installed package
         return int(args.func(args) or 0)
     except MepfrnnError as error:
         print(f"mepfrnn: error: {error}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `mepfrnn worlds | head`: the reader left, nothing is wrong
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print("mepfrnn: interrupted", file=sys.stderr)
         return 130

@@ -17,6 +17,7 @@ from mepfrnn.checkpoint import load_filter
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters.base import Filter
 from mepfrnn.filters.registry import build_classical, filter_kinds
+from mepfrnn.paths import shipped
 from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
@@ -30,7 +31,7 @@ def build_filter(
     kind, _, count = spec.partition(":")
     if kind in filter_kinds():
         return build_classical(kind, count, spec, world, sim, device)
-    path = Path(spec)
+    path = checkpoint_path(spec)
     if path.is_dir():
         return load_filter(path, world, device=device)
     raise MepfrnnError(
@@ -38,3 +39,15 @@ def build_filter(
         "(optionally ':<particles>') or a checkpoint directory"
         + (f" ({spec} is not a directory)" if path.exists() else "")
     )
+
+
+def checkpoint_path(spec: str) -> Path:
+    """A checkpoint folder named on the command line: the path itself when it exists, else the
+    shipped checkpoint of that name (``world10/mepfrnn`` or ``checkpoints/world10/mepfrnn``),
+    so an installed mepfrnn evaluates its shipped checkpoints from any folder."""
+    path = Path(spec)
+    if path.exists() or path.is_absolute():
+        return path
+    parts = path.parts[1:] if path.parts[:1] == ("checkpoints",) else path.parts
+    candidate = shipped("checkpoints").joinpath(*parts)
+    return candidate if candidate.is_dir() else path

@@ -27,10 +27,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.geometry import WorldTensors
+from mepfrnn.paths import shipped, work_path
 
 FREE_CHARS = frozenset(".0 ")
 BLOCKED_CHARS = frozenset("#1")
-WORLDS_DIR = Path(__file__).resolve().parent.parent / "worlds"
+#: The shipped worlds (read-only; mepfrnn.paths): the clone's worlds/ or the wheel's copy.
+WORLDS_DIR = shipped("worlds")
 #: Bounds of the format: sides up to 1000 cells and up to 1000 beacons, so the filters' lookup
 #: tables of any valid world build in seconds (about 5 s for 1000 x 1000 cells with 1000
 #: beacons on one core) and fit in memory; the shipped worlds have at most 81 beacons.
@@ -198,10 +200,14 @@ def world_paths(directory: Path = WORLDS_DIR) -> dict[str, Path]:
 
 
 def get_world(name_or_path: str, directory: Path = WORLDS_DIR) -> World:
-    """A shipped world by name (``world10``) or any world file by path."""
+    """A shipped world by name (``world10``), one of yours in the work root's ``worlds/`` by
+    name, or any world file by path."""
     paths = world_paths(directory)
     if name_or_path in paths:
         return load_world(paths[name_or_path])
+    mine = world_paths(work_path("worlds"))
+    if name_or_path in mine:
+        return load_world(mine[name_or_path])
     candidate = Path(name_or_path)
     if candidate.suffix or candidate.exists():
         return load_world(candidate)

@@ -10,5 +10,6 @@ bash scripts/install-browser.sh
 echo "run-tests: ruff check . && ruff format --check ."
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
-echo "run-tests: pytest"
+echo "run-tests: pytest (then, for the whole suite, scripts/check-wheel.sh)"
 .venv/bin/pytest -q "$@"
+if [ "$#" -eq 0 ]; then bash scripts/check-wheel.sh; fi  # the whole suite: also the installed wheel

@@ -34,7 +34,10 @@ def run(args: argparse.Namespace) -> int:
     for name in names:
         script = BENCHMARKS_DIR / f"bench_{name}.py"
         if not script.is_file():
-            raise MepfrnnError(f"benchmark script not found: {script} (run from a checkout)")
+            raise MepfrnnError(
+                f"benchmark script not found: {script} (the benchmarks come with a clone of the "
+                "repository, not with the installed package)"
+            )
         print(f"== {script.name}", flush=True)
         code = subprocess.call([sys.executable, str(script), *extra])
         if code:

@@ -24,7 +24,6 @@ from pathlib import Path
 import torch
 
 from mepfrnn.atomic import atomic_write_text
-from mepfrnn.checkpoint import CHECKPOINTS_DIR
 from mepfrnn.commands.options import seed_value
 from mepfrnn.data import DATA_DIR, load_or_simulate
 from mepfrnn.devices import resolve_device
@@ -41,6 +40,7 @@ from mepfrnn.evaluate import (
     table1_markdown,
     table2_markdown,
 )
+from mepfrnn.paths import user_or_shipped
 from mepfrnn.progress import Progress
 from mepfrnn.results import DEFAULT_SWEEP_TEST_SIZE, ResultsConfig
 from mepfrnn.results_doc import DOCS_DIR, generate
@@ -108,7 +108,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"test trajectories of Table 2 ({DEFAULT_SWEEP_TEST_SIZE}; first of --test-size)",
     )
     group.add_argument(
-        "--checkpoints", type=Path, default=CHECKPOINTS_DIR, help="shipped checkpoints root"
+        "--checkpoints",
+        type=Path,
+        default=None,
+        help="checkpoints root (default ./checkpoints, else the shipped ones)",
     )
     group.add_argument("--docs", type=Path, default=DOCS_DIR, help=f"docs folder ({DOCS_DIR}/)")
     group.add_argument("--no-plot", action="store_true", help="skip the PNG plots")
@@ -203,7 +206,7 @@ def run_all(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         timing_trajectories=args.timing_trajectories,
         seed=args.seed,
-        checkpoints=args.checkpoints,
+        checkpoints=args.checkpoints or user_or_shipped("checkpoints"),
         data_dir=args.data_dir,
         device=str(resolve_device(args.device)),
     )

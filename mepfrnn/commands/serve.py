@@ -18,7 +18,7 @@ from pathlib import Path
 from types import FrameType
 
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.world import WORLDS_DIR
+from mepfrnn.paths import shipped, work_path
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
@@ -41,12 +41,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--checkpoints",
         type=Path,
-        default=Path("checkpoints"),
-        help="checkpoint folder offered in the app and written by its training "
-        "jobs (default checkpoints)",
+        default=None,
+        help="checkpoint folder offered in the app and written by its training jobs (default: "
+        "./checkpoints, plus the shipped checkpoints, read-only)",
     )
     parser.add_argument(
-        "--worlds", type=Path, default=WORLDS_DIR, help=f"world folder (default {WORLDS_DIR})"
+        "--worlds",
+        type=Path,
+        default=None,
+        help="world folder offered in the app and written by uploads and the editor (default: "
+        "./worlds, plus the shipped worlds, read-only)",
     )
     parser.add_argument("--world", default=None, help="world a new tab starts with")
     parser.set_defaults(func=serve)
@@ -77,7 +81,7 @@ def serve(args: argparse.Namespace) -> int:
     bindable_host(args.host)
     if not 0 <= args.port <= 65535:
         raise MepfrnnError(f"--port {args.port} is not a port number (0..65535)")
-    if args.checkpoints.exists() and not args.checkpoints.is_dir():
+    if args.checkpoints is not None and args.checkpoints.exists() and not args.checkpoints.is_dir():
         raise MepfrnnError(f"--checkpoints {args.checkpoints} is not a folder")
     # The lab's filters take many small per-step ops, where threads only add overhead. A
     # process-wide setting, so it belongs to the process that serves, not to the Lab object.
@@ -89,15 +93,23 @@ def serve(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     limit_malloc_arenas()  # a long-lived server: closed tabs' memory must come back
 
+    # mepfrnn.paths: yours under the work root (written), the shipped ones beside (read-only).
     config = LabConfig(
-        host=args.host, port=args.port, worlds_dir=args.worlds, checkpoints_dir=args.checkpoints
+        host=args.host,
+        port=args.port,
+        worlds_dir=args.worlds or work_path("worlds"),
+        checkpoints_dir=args.checkpoints or work_path("checkpoints"),
+        read_only_worlds=() if args.worlds else (shipped("worlds"),),
+        read_only_checkpoints=() if args.checkpoints else (shipped("checkpoints"),),
+        logs_dir=work_path("runs", "lab-jobs"),
+        data_dir=work_path("data"),
     )
     if args.world:
         config.default_world = args.world
     lab = Lab(config)
     if args.world and args.world not in lab.worlds.names():
         lab.stop()
-        raise MepfrnnError(f"--world '{args.world}' is not in {args.worlds}")
+        raise MepfrnnError(f"--world '{args.world}' is not in {config.worlds_dir}")
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

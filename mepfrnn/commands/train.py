@@ -32,6 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from mepfrnn.checkpoint import CHECKPOINTS_DIR, model_class
 from mepfrnn.errors import MepfrnnError, describe_validation_error
+from mepfrnn.paths import shipped
 from mepfrnn.ssm import SimConfig
 from mepfrnn.train import (
     FAST_RECIPE,
@@ -208,7 +209,12 @@ class Recipe(BaseModel):
 
 
 def load_recipe(path: Path) -> Recipe:
-    """A recipe from JSON: an object with ``runs`` (and ``defaults``), or just the list."""
+    """A recipe from JSON: an object with ``runs`` (and ``defaults``), or just the list; a
+    name that is not a file here may be a shipped recipe (``cpu.json`` or ``recipes/cpu``)."""
+    if not path.is_file() and not path.is_absolute():
+        name = path.name if path.suffix else f"{path.name}.json"
+        if (shipped("recipes") / name).is_file():
+            path = shipped("recipes") / name
     if not path.is_file():
         raise MepfrnnError(f"recipe file not found: {path}")
     try:

@@ -14,6 +14,7 @@ import tempfile
 from pathlib import Path
 
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.paths import work_path
 from mepfrnn.world import WORLDS_DIR, World, get_world, import_reference_csv, world_paths
 
 CONVENTIONS = ("mepfrnn", "pfrnn")
@@ -93,7 +94,7 @@ def show_world(args: argparse.Namespace) -> int:
 
 def import_world(args: argparse.Namespace) -> int:
     world = import_reference_csv(args.csv, args.convention, name=args.name)
-    output: Path = args.output or WORLDS_DIR / f"{world.name}.json"
+    output: Path = args.output or work_path("worlds", f"{world.name}.json")  # yours, not shipped
     if output.exists() and not args.force:
         raise MepfrnnError(f"{output} already exists (use --force to replace it)")
     if output.exists() and not output.is_file():
