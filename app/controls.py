@@ -32,6 +32,7 @@ from mepfrnn.lab.playback import MAX_SPEED, MIN_SPEED
 from mepfrnn.lab.plots import ErrorPlot, EssPlot, css
 from mepfrnn.lab.scene import Layers
 from mepfrnn.lab.session import MAX_SEED, RESAMPLING_SCHEMES, Frame, parse_seed
+from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 NO_CHECKPOINT = "(none fits this world: train one)"
@@ -160,6 +161,29 @@ class LabControls:
                 icon=viser.Icon.MAP_PIN,
                 hint="Then click a free spot on the floor: the new trajectory starts there",
             )
+        with gui.add_folder("Simulation", expand_by_default=False):
+            paper = SimConfig()
+            self.length = gui.add_slider(
+                "Trajectory length", 10, 500, 10, self.session.sim.steps, hint="Steps T"
+            )
+            self.motion_noise = gui.add_slider(
+                "Motion noise ×",
+                0.0,
+                5.0,
+                0.25,
+                1.0,
+                hint=f"Times the paper's: speed ±{paper.speed_noise:g}, heading "
+                f"±{paper.heading_noise:g} turns per step",
+            )
+            self.range_noise = gui.add_slider(
+                "Range noise ±",
+                0.0,
+                1.0,
+                0.05,
+                self.session.sim.measurement_noise,
+                hint="Half-width of the uniform noise on every measured range (paper: 0.1)",
+            )
+            gui.add_markdown("<small>A change starts a new trajectory (same seed) with it.</small>")
         with gui.add_folder("Time"):
             self.play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
             self.stepper = gui.add_button_group("", (BACK, FORWARD))
@@ -259,6 +283,7 @@ class LabControls:
 
     def _wire(self) -> None:
         ctx, s = self.ctx, self.session
+        self.settler = Settler(self._callback)
 
         def on(handle: object, fn: Callable[[], object], event: str = "on_update") -> None:
             getattr(handle, event)(lambda _: self._callback(fn))
@@ -271,10 +296,11 @@ class LabControls:
         on(self.play, ctx.player.toggle, "on_click")
         on(self.stepper, self._step, "on_click")
         on(self.kidnap, self._kidnap, "on_click")
+        for handle in (self.length, self.motion_noise, self.range_noise):
+            self.settler.watch(handle, lambda _v: self._set_sim())
         on(self.drive, self._drive, "on_click")
         on(self.time, lambda: s.seek(int(self.time.value)))
         on(self.show_measurement, self._show_layers)
-        self.settler = Settler(self._callback)
         on(self.phases, lambda: s.set_phase_stepping(bool(self.phases.value)))
         for kind, menu in self.resampling.items():
             on(menu, lambda k=kind, m=menu: s.configure(k, resampling=m.value))
@@ -319,6 +345,16 @@ class LabControls:
             trail=int(trail),
         )
         self.session.refresh()
+
+    def _set_sim(self) -> None:
+        paper = SimConfig()
+        scale = float(self.motion_noise.value)
+        self.session.set_sim(
+            steps=int(self.length.value),
+            speed_noise=paper.speed_noise * scale,
+            heading_noise=paper.heading_noise * scale,
+            measurement_noise=float(self.range_noise.value),
+        )
 
     def _kidnap(self) -> None:
         self.ctx.player.pause()
@@ -425,6 +461,9 @@ class LabControls:
                     self.seed.value = str(s.trajectory.seed)
                 self.time.max = s.steps
                 self.time.value = s.time
+                self.length.value = s.sim.steps
+                self.range_noise.value = s.sim.measurement_noise
+                self.motion_noise.value = s.sim.speed_noise / SimConfig().speed_noise
                 self.speed.value = self.ctx.player.speed
                 self.sync_slots()
                 self.sync_play(self.ctx.player.playing)

@@ -15,7 +15,7 @@ from mepfrnn.kinds import NEURAL_KINDS
 
 #: Default particle count and slider range (min, max, step) of the classical filters.
 DEFAULT_PARTICLES = {"pf": 200, "mkf": 50}
-PARTICLE_RANGE = {"pf": (10, 2000, 10), "mkf": (5, 500, 5)}
+PARTICLE_RANGE = {"pf": (10, 100_000, 10), "mkf": (5, 500, 5)}
 FALLBACK_RANGE = (1, 1000, 1)
 
 

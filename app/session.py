@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from pydantic import ValidationError
 
-from mepfrnn.errors import MepfrnnError
+from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.explain import commanded_step, ess, kidnap_pose, measured_beacons
 from mepfrnn.filters.base import Color
 from mepfrnn.kinds import title
@@ -405,6 +406,24 @@ class Session:
                 self._emit_slots()
                 self._emit_frame()
                 raise
+            self._emit_slots()
+            self._emit_frame()
+
+    def set_sim(self, **changes: float | int) -> None:
+        """Change the simulation (e.g. ``steps``, ``speed_noise``, ``heading_noise``,
+        ``measurement_noise``) and start a new trajectory with it, same seed; the filters are
+        rebuilt for it. A value the model refuses raises with the reason, nothing changed."""
+        with self.lock:
+            world, traj, _ = self._require()
+            try:
+                sim = SimConfig.model_validate({**self.sim.model_dump(), **changes})
+            except ValidationError as error:
+                raise MepfrnnError(describe_validation_error(error, "simulation")) from None
+            if sim == self.sim:
+                return
+            trajectory = Trajectory.simulate(world, traj.seed, sim)  # may raise: commit after
+            self.sim, self.trajectory, self.time, self.driving = sim, trajectory, 1, False
+            self._rebuild_all()
             self._emit_slots()
             self._emit_frame()
 

@@ -486,3 +486,39 @@ def test_the_error_plot_has_labels_a_now_marker_and_a_stable_range(browser: Brow
     assert chart.handle.axes[0]["incrs"][0] == 1.0
     assert {a.get("scale") for a in chart.handle.axes[1:]} == {"loss", "mse"}
     chart.remove()
+
+
+def test_simulation_sliders_start_a_new_trajectory_with_them(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    s = tab.session
+    seed = s.trajectory.seed
+    controls.length.value = 40
+    assert s.sim.steps == 40 and s.trajectory.steps == 40 and s.trajectory.seed == seed
+    assert controls.time.max == 40 and all(t.trajectory is s.trajectory for t in s.tracks.values())
+    controls.range_noise.value = 0.5
+    noise = s.trajectory.measurements[0].numpy() - np.stack(
+        [
+            np.sort(np.linalg.norm(s.world.beacon_array - p[:2], axis=1))[:5]
+            for p in s.trajectory.states
+        ]
+    )
+    assert s.sim.measurement_noise == 0.5 and np.abs(noise).max() <= 0.5 + 1e-4
+    assert np.abs(noise).max() > 0.3  # wider than the paper's 0.1
+    controls.motion_noise.value = 0.0  # no engine or heading noise: a straight, even walk
+    steps = np.linalg.norm(np.diff(s.trajectory.states[:, :2], axis=0), axis=1)
+    assert s.sim.speed_noise == 0.0 and s.sim.heading_noise == 0.0
+    assert np.allclose(steps[steps > 1e-6], s.sim.speed, atol=1e-4)
+    controls.motion_noise.value = 1.0
+    controls.range_noise.value = 0.1
+    controls.length.value = 100
+    assert s.sim == type(s.sim)()  # back to the paper's
+
+
+def test_a_pf_with_100000_particles_runs_and_draws(browser: Browser) -> None:
+    tab, controls = browser.tab, browser.tab.controls
+    controls.slots["pf"].particles.value = 100_000
+    assert tab.session.slots["pf"].particles == 100_000, tab.notices[-1:]
+    controls.time.value = 3
+    assert len(node(tab, "/filters/pf/cloud").batched_positions) == 100_000
+    assert "PF (100000)" in controls.numbers.content
+    controls.slots["pf"].particles.value = 200

@@ -407,3 +407,24 @@ def test_clouds_hide_from_the_show_folder(chromium: Path, lab: Lab, tmp_path: Pa
         time.sleep(2.0)
         hidden = _orange_pixels(canvas.screenshot())
         assert shown > 100 and hidden < shown / 4, (shown, hidden)
+
+
+def test_trajectory_length_and_a_large_pf_from_the_page(
+    chromium: Path, lab: Lab, tmp_path: Path
+) -> None:
+    with open_page(chromium, lab, tmp_path / "profile", 1600, 1000) as (page, tab, _):
+        page.get_by_text("Simulation", exact=True).first.click()  # the folder starts closed
+        box = number_box(page, "Trajectory length")
+        box.click()
+        box.press("Control+a")
+        box.type("40", delay=60)
+        assert wait_for(lambda: tab.session.trajectory.steps == 40, timeout=10)
+        page.wait_for_function("() => /step\\s*1\\s*\\/\\s*40/.test(document.body.innerText)")
+        particles = number_box(page, "PF particles")
+        particles.click()
+        particles.press("Control+a")
+        particles.type("100000", delay=60)
+        assert wait_for(lambda: tab.session.slots["pf"].particles == 100_000, timeout=20)
+        page.wait_for_function(
+            "() => document.body.innerText.includes('PF (100000)')", timeout=20_000
+        )
