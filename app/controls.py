@@ -254,6 +254,11 @@ class LabControls:
                 0,
                 hint="Show only the last steps of every path (0: the whole path)",
             )
+            self.follow = gui.add_checkbox(
+                "Follow the robot",
+                False,
+                hint="Keep the camera centred on the true pose (zoom in first: scroll)",
+            )
             self.show_heatmap = gui.add_checkbox(
                 "Likelihood heat map",
                 ctx.view.show_heatmap,
@@ -316,6 +321,7 @@ class LabControls:
         for handle in (self.show_paths, self.show_clouds, self.show_estimates):
             on(handle, self._show_layers)
         on(self.trail, self._show_layers)
+        on(self.follow, self.session.refresh)
         self.settler.watch(self.speed, lambda v: ctx.player.set_speed(float(v)))  # type: ignore[arg-type]
         for kind, w in self.slots.items():
             on(w.toggle, lambda k=kind, w=w: s.configure(k, enabled=w.toggle.value))

@@ -480,3 +480,15 @@ def frame_camera(client: viser.ClientHandle, world: World) -> CameraFraming:
     client.camera.look_at = look_at
     client.camera.far = max(1000.0, distance * 4)
     return CameraFraming(aspect, position, look_at)
+
+
+def follow_camera(client: viser.ClientHandle, pose: np.ndarray) -> None:
+    """Centre the camera on ``pose`` (x, y) from straight above, keeping its distance (the
+    user's zoom) and the screen-up = +y orientation."""
+    camera = client.camera
+    position = np.asarray(camera.position, dtype=np.float64)
+    look_at = np.asarray(camera.look_at, dtype=np.float64)
+    distance = max(float(np.linalg.norm(position - look_at)), 1.0)
+    target = np.array([float(pose[0]), float(pose[1]), 0.0])
+    camera.position = target + np.array([0.0, -distance * 1e-3, distance])
+    camera.look_at = target  # after the position, as frame_camera does

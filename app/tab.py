@@ -20,7 +20,7 @@ from mepfrnn.lab.config import LabConfig
 from mepfrnn.lab.controls import LabControls
 from mepfrnn.lab.panels import Catalogs, Panel, PanelContext, panel_classes
 from mepfrnn.lab.playback import Player
-from mepfrnn.lab.scene import CameraFraming, SceneView, frame_camera
+from mepfrnn.lab.scene import CameraFraming, SceneView, follow_camera, frame_camera
 from mepfrnn.lab.session import Frame, Session, SessionListener
 from mepfrnn.lab.training import JobManager, TrainingJob
 from mepfrnn.lab.training_panel import TrainingPanel
@@ -130,6 +130,8 @@ class Tab(SessionListener):
             for panel in self.panels:
                 self._panel_call(panel.on_frame, frame)
             self.controls.show_legend(frame)  # after the panels: it lists what they drew
+            if self.controls.follow.value:
+                follow_camera(self.client, frame.true_pose)
         self.frames_drawn += 1
         self.player.wake()
 
@@ -173,7 +175,10 @@ class Tab(SessionListener):
 
     def guarded(self, fn: Callable[[], Any], title: str = "Not possible") -> Any:
         """Run a GUI action: user errors become notifications, bugs are logged and reported;
-        the server keeps serving either way."""
+        the server keeps serving either way. A closed tab runs none (GUI events its browser
+        sent before leaving may still be queued)."""
+        if self._closed:
+            return None
         try:
             return fn()
         except MepfrnnError as error:

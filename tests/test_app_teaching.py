@@ -522,3 +522,24 @@ def test_a_pf_with_100000_particles_runs_and_draws(browser: Browser) -> None:
     assert len(node(tab, "/filters/pf/cloud").batched_positions) == 100_000
     assert "PF (100000)" in controls.numbers.content
     controls.slots["pf"].particles.value = 200
+
+
+def test_the_camera_follows_the_robot(browser: Browser, monkeypatch: pytest.MonkeyPatch) -> None:
+    import mepfrnn.lab.tab as tab_module
+
+    followed: list[np.ndarray] = []
+    original = tab_module.follow_camera
+    monkeypatch.setattr(
+        tab_module,
+        "follow_camera",
+        lambda client, pose: (followed.append(np.array(pose)), original(client, pose)),
+    )
+    tab, controls = browser.tab, browser.tab.controls
+    controls.follow.value = True
+    for t in (5, 20):
+        controls.time.value = t
+        np.testing.assert_allclose(followed[-1], tab.session.trajectory.states[t - 1])
+    controls.follow.value = False
+    count = len(followed)
+    controls.time.value = 40
+    assert len(followed) == count  # off: the camera stays where the user put it

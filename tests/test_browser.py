@@ -428,3 +428,20 @@ def test_trajectory_length_and_a_large_pf_from_the_page(
         page.wait_for_function(
             "() => document.body.innerText.includes('PF (100000)')", timeout=20_000
         )
+
+
+def test_the_camera_follows_the_robot_in_the_page(chromium: Path, lab: Lab, tmp_path: Path) -> None:
+    with open_page(chromium, lab, tmp_path / "profile", 1400, 860) as (page, tab, _):
+        page.get_by_text("Follow the robot", exact=True).first.click()
+        assert wait_for(lambda: tab.controls.follow.value, timeout=10)
+        for t in (10, 30):
+            with tab.session.lock:
+                tab.controls.time.value = t
+            truth = tab.session.trajectory.states[t - 1, :2]
+            # The browser reports its camera back: it looks at (near: the client eases its
+            # camera) the true pose now, far from the world's centre where it started.
+            assert np.linalg.norm(truth - 13.5) > 3
+            assert wait_for(
+                lambda xy=truth: np.linalg.norm(tab.client.camera.look_at[:2] - xy) < 1.5,
+                timeout=10,
+            ), (tab.client.camera.look_at, truth)
