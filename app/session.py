@@ -486,6 +486,15 @@ class Session:
         self._emit_slots()
         self._emit_frame()
 
+    def record_all(self) -> None:
+        """Record every enabled filter to the end of the trajectory (for an export)."""
+        with self.lock:
+            failed = False
+            for track in list(self.tracks.values()):
+                failed |= not self._advance(track, self.steps)
+            if failed:
+                self._emit_slots()
+
     def refresh(self) -> None:
         """Draw the current step again (a view option changed, nothing in the session)."""
         with self.lock:

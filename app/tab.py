@@ -18,6 +18,7 @@ from mepfrnn.errors import MepfrnnError
 from mepfrnn.lab.catalog import CheckpointCatalog, WorldCatalog
 from mepfrnn.lab.config import LabConfig
 from mepfrnn.lab.controls import LabControls
+from mepfrnn.lab.export import ExportControls
 from mepfrnn.lab.panels import Catalogs, Panel, PanelContext, panel_classes
 from mepfrnn.lab.playback import Player
 from mepfrnn.lab.scene import CameraFraming, SceneView, follow_camera, frame_camera
@@ -73,6 +74,7 @@ class Tab(SessionListener):
             context = self.panel_context()
             with tabs.add_tab("Lab", viser.Icon.MAP):
                 self.controls = LabControls(context)
+                self.export = ExportControls(client.gui, client, self.session, self.guarded)
             with tabs.add_tab("Training", viser.Icon.BRAIN):
                 self.training = TrainingPanel(context)
             for cls in panel_classes():

@@ -543,3 +543,26 @@ def test_the_camera_follows_the_robot(browser: Browser, monkeypatch: pytest.Monk
     count = len(followed)
     controls.time.value = 40
     assert len(followed) == count  # off: the camera stays where the user put it
+
+
+def test_the_run_exports_as_csv(browser: Browser) -> None:
+    import csv
+    import io
+
+    tab = browser.tab
+    s = tab.session
+    text = tab.export.send_csv()
+    rows = list(csv.reader(io.StringIO(text)))
+    assert rows[0][0].startswith(f"# world {s.world.name}, seed {s.trajectory.seed}")
+    header, body = rows[1], rows[2:]
+    assert header[:4] == ["step", "true_x", "true_y", "true_heading"]
+    assert len(body) == s.steps and body[-1][0] == str(s.steps)
+    values = np.array(body, dtype=float)
+    np.testing.assert_allclose(values[:, 1:4], s.trajectory.states, atol=1e-5)
+    for track in s.tracks.values():
+        name = track.label.replace(" ", "")
+        column = header.index(f"{name}_x")
+        np.testing.assert_allclose(values[:, column : column + 3], track.estimates, atol=1e-5)
+        np.testing.assert_allclose(
+            values[:, header.index(f"{name}_error")], track.errors(s.steps), atol=1e-5
+        )

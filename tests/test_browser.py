@@ -445,3 +445,20 @@ def test_the_camera_follows_the_robot_in_the_page(chromium: Path, lab: Lab, tmp_
                 lambda xy=truth: np.linalg.norm(tab.client.camera.look_at[:2] - xy) < 1.5,
                 timeout=10,
             ), (tab.client.camera.look_at, truth)
+
+
+def test_exports_download_a_png_and_a_csv(chromium: Path, lab: Lab, tmp_path: Path) -> None:
+    with open_page(chromium, lab, tmp_path / "profile", 1400, 860) as (page, tab, _):
+        page.get_by_text("Export", exact=True).first.click()  # the folder starts closed
+        with page.expect_download(timeout=60_000) as download:
+            page.get_by_role("button", name="Run as CSV").first.click()
+        text = Path(download.value.path()).read_text()
+        assert download.value.suggested_filename == f"world27-seed{tab.session.trajectory.seed}.csv"
+        assert len(text.strip().splitlines()) == 2 + tab.session.steps
+        with page.expect_download(timeout=60_000) as download:
+            page.get_by_role("button", name="Step as PNG").first.click()
+        png = Path(download.value.path()).read_bytes()
+        assert download.value.suggested_filename.endswith("-step1.png")
+        drawn, colours = _drawn_fraction(png)
+        assert Image.open(io.BytesIO(png)).size == (1280, 720)
+        assert drawn > 0.05 and colours > 20, (drawn, colours)
