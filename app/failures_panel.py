@@ -23,6 +23,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 
+import numpy as np
+import torch
 import viser
 
 from mepfrnn.errors import MepfrnnError
@@ -30,9 +32,11 @@ from mepfrnn.failures import Failure, FailureSearch, failure_trajectory, find_fa
 from mepfrnn.lab.filters import SlotConfig
 from mepfrnn.lab.history import Trajectory
 from mepfrnn.lab.panels import Panel, register_panel
-from mepfrnn.lab.session import parse_seed
+from mepfrnn.lab.scene import WALL_HEIGHT
+from mepfrnn.lab.session import Frame, parse_seed
 from mepfrnn.specs import build_filter
 from mepfrnn.ssm import SimConfig
+from mepfrnn.symmetry import world_symmetries
 from mepfrnn.world import World
 
 log = logging.getLogger(__name__)
@@ -44,6 +48,7 @@ CHUNK_SIZE = 32
 #: At most this many failures get a button (the count says how many there are).
 MAX_LISTED = 40
 NO_FILTER = "(enable a filter in the Lab tab)"
+FAILURE_COLOR = (192, 41, 66)
 
 
 class SearchState(Enum):
@@ -184,6 +189,47 @@ class FailuresPanel(Panel):
     def close(self) -> None:
         if self.job is not None:
             self.job.cancel.set()
+
+    def on_frame(self, frame: Frame) -> None:
+        """While a loaded failure is shown: the searched filter's estimate -> truth as a
+        line, and the wrong twin it settled on as a highlighted marker with its name."""
+        scene = self.ctx.scene
+        failure, job = self.loaded, self.job
+        trajectory = self.ctx.session.trajectory
+        shown = (
+            failure is not None
+            and job is not None
+            and trajectory is not None
+            and trajectory.filter_seed == failure.filter_seed
+            and trajectory.seed == failure.batch_seed
+        )
+        estimate = next((f for f in frame.filters if job and f.slot == job.slot.kind), None)
+        if not shown or estimate is None:
+            scene.remove_by_name(self.node("overlay"))
+            return
+        assert failure is not None
+        symmetry = next(s for s in world_symmetries(frame.world) if s.name == failure.twin)
+        twin = symmetry.apply(torch.as_tensor(frame.true_pose, dtype=torch.float32)).numpy()
+        z = WALL_HEIGHT + 0.2
+        scene.add_line_segments(
+            self.node("overlay/error"),
+            np.array([[[*estimate.estimate[:2], z], [*frame.true_pose[:2], z]]]),
+            FAILURE_COLOR,
+            thickness=0.08,
+        )
+        scene.add_icosphere(
+            self.node("overlay/twin"),
+            radius=0.35,
+            color=FAILURE_COLOR,
+            opacity=0.45,
+            position=(float(twin[0]), float(twin[1]), z),
+        )
+        scene.add_label(
+            self.node("overlay/twin/label"),
+            f"wrong twin ({failure.twin})",
+            position=(0.0, 0.45, 0.0),
+            anchor="bottom-center",
+        )
 
     # --- actions (GUI callbacks, under the session lock) ------------------------------------
 
@@ -353,7 +399,10 @@ class FailuresPanel(Panel):
             f"{head}<br/>done in {job.elapsed:.1f} s: {search.num_wrong} wrong at the end, "
             f"**{len(search.failures)}** on a wrong twin, {len(search.lost)} lost elsewhere"
             + (
-                f", {_count(search.num_unreproduced, 'twin ending')} not reproduced alone"
+                f", {_count(search.num_unreproduced, 'twin ending')} not reproduced alone "
+                "(the batch run ended on a twin, a replay of that trajectory alone did not: "
+                "the filter's random draws differ between a batch and a single run, so such "
+                "endings are chance, not a weakness to study, and are not listed)"
                 if search.num_unreproduced
                 else ""
             )

@@ -333,6 +333,17 @@ def test_a_failure_search_lists_failures_and_loads_one_at_its_commit_step(
     estimate = track.estimates[s.time - 1, :2]
     assert np.linalg.norm(estimate - twin) < search.criteria.twin_radius
     assert "Failure loaded" in tab.notices[-1].title
+    # Drawn for the researcher: estimate -> truth, and the wrong twin highlighted and named.
+    line = node(tab, "/ext/failurespanel/overlay/error").points[0]
+    np.testing.assert_allclose(line[0, :2], estimate, atol=1e-4)
+    np.testing.assert_allclose(line[1, :2], truth[:2], atol=1e-4)
+    marker = node(tab, "/ext/failurespanel/overlay/twin")
+    np.testing.assert_allclose(marker.position[:2], twin, atol=1e-4)
+    label = node(tab, "/ext/failurespanel/overlay/twin/label")
+    assert label.text == f"wrong twin ({failure.twin})"
+    tab.controls.seed.value = "5"
+    tab.controls.new.value = True  # another trajectory: the overlay goes
+    assert "/ext/failurespanel/overlay/error" not in names(tab)
 
 
 def test_a_search_can_be_cancelled_and_nonsense_is_refused(flipped: Browser) -> None:
