@@ -29,7 +29,7 @@ def main() -> None:
 
     world = get_world(args.world)
     config = TrainConfig(minutes=args.minutes, train_size=600, val_size=100, data_dir="runs/data")
-    result = train(world, "mepfrnn", config, args.out, overwrite=True, progress=False)
+    result = train(world, "mepfrnn", config, args.out, overwrite=True)
     assert result.best is not None
     print(f"trained {result.epochs} epochs: best validation MSE_c {result.best.val_mse_c:.2f}")
 

@@ -52,7 +52,7 @@ from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.memory import check_fits
 from mepfrnn.metrics import LOSSES, fse, mse_c
 from mepfrnn.models.base import NeuralModel, Precision
-from mepfrnn.progress import Progress
+from mepfrnn.progress import ProgressCallback
 from mepfrnn.simulate import Trajectories
 from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, world_from_json
@@ -486,7 +486,7 @@ def _train_epoch(
     out_of_time: Callable[[], bool],
     stopping: Callable[[], bool],
     step_times: list[float],
-    progress: bool,
+    progress: ProgressCallback | None,
 ) -> _EpochResult:
     """One pass over the shuffled training set (the paper's recipe plus the schedule,
     curriculum and precision options); stops early on a budget or the stop event."""
@@ -497,35 +497,34 @@ def _train_epoch(
     params = [p for p in model.parameters() if p.requires_grad]
     model.train()
     result = _EpochResult(sequence_steps=total_steps)
-    with Progress(num_batches, f"epoch {epoch + 1}/{config.epochs}", force=False) as bar:
-        bar.enabled = bar.enabled and progress
-        for index in range(num_batches):
-            if stopping():
-                result.stopped = True
-                return result
-            step_started = time.perf_counter()
-            elapsed = clock.cpu() if config.budget_minutes is not None else clock.wall()
-            steps = result.sequence_steps = sequence_steps(config, total_steps, elapsed)
-            for group in optimizer.param_groups:
-                group["lr"] = learning_rate(config, clock.step, elapsed)
-            batch = data.subset(order[index * config.batch_size : (index + 1) * config.batch_size])
-            estimates = model(batch.motions[:, :steps], batch.measurements[:, :steps]).estimates
-            loss = loss_fn(estimates, batch.states[:, :steps], beta=config.beta)
-            optimizer.zero_grad(set_to_none=True)
-            if torch.isfinite(loss):
-                loss.backward()
-                if config.grad_clip is not None:
-                    torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-                optimizer.step()
-                clock.step += 1
-                result.loss_sum += float(loss.detach()) * len(batch)
-                result.loss_count += len(batch)
-            step_times.append(time.perf_counter() - step_started)
-            running = result.loss_sum / result.loss_count if result.loss_count else float("nan")
-            bar.update(index + 1, f"loss {running:.4g}")
-            if out_of_time():
-                result.cut = index + 1 < num_batches
-                break
+    for index in range(num_batches):
+        if stopping():
+            result.stopped = True
+            return result
+        step_started = time.perf_counter()
+        elapsed = clock.cpu() if config.budget_minutes is not None else clock.wall()
+        steps = result.sequence_steps = sequence_steps(config, total_steps, elapsed)
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(config, clock.step, elapsed)
+        batch = data.subset(order[index * config.batch_size : (index + 1) * config.batch_size])
+        estimates = model(batch.motions[:, :steps], batch.measurements[:, :steps]).estimates
+        loss = loss_fn(estimates, batch.states[:, :steps], beta=config.beta)
+        optimizer.zero_grad(set_to_none=True)
+        if torch.isfinite(loss):
+            loss.backward()
+            if config.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+            optimizer.step()
+            clock.step += 1
+            result.loss_sum += float(loss.detach()) * len(batch)
+            result.loss_count += len(batch)
+        step_times.append(time.perf_counter() - step_started)
+        running = result.loss_sum / result.loss_count if result.loss_count else float("nan")
+        if progress is not None:
+            progress(index + 1, num_batches, f"loss {running:.4g}")
+        if out_of_time():
+            result.cut = index + 1 < num_batches
+            break
     if result.loss_count == 0:
         raise MepfrnnError(
             f"training diverged: every batch of epoch {epoch + 1} had a non-finite loss "
@@ -589,7 +588,7 @@ def train(
     config: TrainConfig,
     out_dir: Path,
     resume: bool = False,
-    progress: bool = True,
+    progress: ProgressCallback | None = None,
     on_epoch: Callable[[EpochMetrics], None] | None = None,
     stop: threading.Event | None = None,
     overwrite: bool = False,
@@ -597,7 +596,8 @@ def train(
     """Train a ``kind`` model on ``world`` into ``out_dir`` (see the module docstring).
 
     ``resume`` continues from ``out_dir/last.pt``; otherwise ``out_dir`` must not hold a run
-    unless ``overwrite``. ``progress`` shows a bar on a terminal; ``on_epoch`` gets every
+    unless ``overwrite``. ``progress(batch, batches, note)`` is called after every optimizer
+    step (the command draws it as a bar); ``on_epoch`` gets every
     metrics line; setting ``stop`` ends the run at the next optimizer step.
     """
     out_dir = Path(out_dir)
@@ -636,7 +636,7 @@ def _train_locked(
     config: TrainConfig,
     out_dir: Path,
     resume: bool,
-    progress: bool,
+    progress: ProgressCallback | None,
     on_epoch: Callable[[EpochMetrics], None] | None,
     stop: threading.Event | None,
     overwrite: bool,

@@ -69,7 +69,7 @@ def world_file(tmp_path: Path) -> Path:
 def test_tiny_run_writes_metrics_and_a_loadable_checkpoint(tmp_path: Path, tiny_kinds) -> None:
     world, out = tiny.tiny_world(), tmp_path / "run"
     seen = []
-    result = train(world, "tiny", config(tmp_path), out, progress=False, on_epoch=seen.append)
+    result = train(world, "tiny", config(tmp_path), out, on_epoch=seen.append)
     lines = metrics(out)
     assert [line["epoch"] for line in lines] == [1, 2] and len(seen) == 2
     for line in lines:
@@ -92,16 +92,16 @@ def test_tiny_run_writes_metrics_and_a_loadable_checkpoint(tmp_path: Path, tiny_
 def test_loss_falls_on_a_tiny_set(tmp_path: Path, tiny_kinds) -> None:
     out = tmp_path / "run"
     cfg = config(tmp_path, epochs=40, train_size=8, val_size=4, batch_size=8, lr=1e-2)
-    train(tiny.tiny_world(), "tiny", cfg, out, progress=False)
+    train(tiny.tiny_world(), "tiny", cfg, out)
     losses = [line["train_loss"] for line in metrics(out)]
     assert min(losses[-5:]) < 0.5 * losses[0]
 
 
 def test_resume_continues_epochs_and_optimizer_state(tmp_path: Path, tiny_kinds) -> None:
     world, out = tiny.tiny_world(), tmp_path / "run"
-    train(world, "tiny", config(tmp_path, epochs=2), out, progress=False)
+    train(world, "tiny", config(tmp_path, epochs=2), out)
     first = torch.load(out / LAST_NAME, weights_only=True)
-    result = train(world, "tiny", config(tmp_path, epochs=4), out, resume=True, progress=False)
+    result = train(world, "tiny", config(tmp_path, epochs=4), out, resume=True)
     assert result.epochs == 4
     assert [line["epoch"] for line in metrics(out)] == [1, 2, 3, 4]
     state = torch.load(out / LAST_NAME, weights_only=True)
@@ -122,19 +122,19 @@ def test_resume_continues_epochs_and_optimizer_state(tmp_path: Path, tiny_kinds)
 
 def test_an_existing_run_is_never_overwritten_by_accident(tmp_path: Path, tiny_kinds) -> None:
     world, out = tiny.tiny_world(), tmp_path / "run"
-    train(world, "tiny", config(tmp_path, epochs=1), out, progress=False)
+    train(world, "tiny", config(tmp_path, epochs=1), out)
     before = (out / MANIFEST_NAME).read_text()
     with pytest.raises(MepfrnnError, match="already holds a training run"):
         train(world, "tiny", config(tmp_path, epochs=1), out)
     assert (out / MANIFEST_NAME).read_text() == before
-    train(world, "tinymap", config(tmp_path, epochs=1), out, overwrite=True, progress=False)
+    train(world, "tinymap", config(tmp_path, epochs=1), out, overwrite=True)
     assert read_manifest(out).kind == "tinymap" and len(metrics(out)) == 1
 
 
 def test_time_budget_cuts_the_epoch_and_finishes_it(tmp_path: Path, tiny_kinds) -> None:
     out = tmp_path / "run"
     cfg = config(tmp_path, epochs=100, minutes=1e-9)
-    result = train(tiny.tiny_world(), "tiny", cfg, out, progress=False)
+    result = train(tiny.tiny_world(), "tiny", cfg, out)
     assert result.stop_reason == "budget" and result.epochs == 1
     (line,) = metrics(out)
     assert line["partial"] is True and line["best"] is True
@@ -154,7 +154,6 @@ def test_stop_event_ends_the_run_without_a_half_epoch(tmp_path: Path, tiny_kinds
         "tiny",
         config(tmp_path, epochs=50),
         out,
-        progress=False,
         on_epoch=stop_after_first,
         stop=stop,
     )
@@ -166,9 +165,7 @@ def test_stop_event_ends_the_run_without_a_half_epoch(tmp_path: Path, tiny_kinds
 
 def test_half_precision_option(tmp_path: Path, tiny_kinds) -> None:
     out = tmp_path / "run"
-    train(
-        tiny.tiny_world(), "tiny", config(tmp_path, epochs=1, dtype="float16"), out, progress=False
-    )
+    train(tiny.tiny_world(), "tiny", config(tmp_path, epochs=1, dtype="float16"), out)
     model, manifest = load_checkpoint(out)
     assert manifest.dtype == "float16"
     assert all(p.dtype == torch.float32 for p in model.parameters())
@@ -404,7 +401,7 @@ def test_sigkill_mid_run_leaves_the_last_checkpoint_loadable(tmp_path: Path, tin
     assert epochs_done >= 2
     # The killed run resumes where last.pt left it.
     cfg = TrainConfig.model_validate({**read_run(out).train_config, "epochs": epochs_done + 1})
-    result = train(tiny.tiny_world(), kind, cfg, out, resume=True, progress=False)
+    result = train(tiny.tiny_world(), kind, cfg, out, resume=True)
     assert result.epochs == epochs_done + 1
     assert [line["epoch"] for line in metrics(out)] == list(range(1, epochs_done + 2))
 
@@ -435,7 +432,7 @@ REAL_KINDS = sorted(set(models.MODEL_CLASSES) - set(tiny.TINY_CLASSES))
 def test_real_model_trains_one_epoch(tmp_path: Path, kind: str) -> None:
     world, out = get_world("world10"), tmp_path / kind
     cfg = config(tmp_path, epochs=1, train_size=8, val_size=4, batch_size=8)
-    train(world, kind, cfg, out, progress=False)
+    train(world, kind, cfg, out)
     (line,) = metrics(out)
     assert line["best"] and line["val_mse_c"] > 0
     model, manifest = load_checkpoint(out, world, kind=kind)
@@ -471,7 +468,7 @@ def test_curriculum_grows_the_sequence_over_half_the_schedule(tmp_path: Path) ->
 def test_cpu_budget_spans_resumes_and_is_recorded(tmp_path: Path, tiny_kinds) -> None:
     out = tmp_path / "run"
     cfg = config(tmp_path, epochs=10_000, budget_minutes=0.02, precision="bfloat16")
-    first = train(tiny.tiny_world(), "tiny", cfg, out, progress=False)
+    first = train(tiny.tiny_world(), "tiny", cfg, out)
     assert first.stop_reason == "budget" and first.epochs >= 1
     info = read_run(out)
     assert info.cpu_seconds is not None and info.cpu_seconds >= 0.02 * 60
@@ -479,7 +476,7 @@ def test_cpu_budget_spans_resumes_and_is_recorded(tmp_path: Path, tiny_kinds) ->
     assert all(line["cpu_seconds"] is not None for line in lines)
     assert lines[0]["warmup_seconds"] is not None or len(lines) == 1
     # Resuming a spent budget trains nothing more and says so.
-    again = train(tiny.tiny_world(), "tiny", cfg, out, resume=True, progress=False)
+    again = train(tiny.tiny_world(), "tiny", cfg, out, resume=True)
     assert again.stop_reason == "budget" and again.epochs == first.epochs
     model, manifest = load_checkpoint(out)
     assert manifest.train_config["precision"] == "bfloat16"
@@ -523,9 +520,9 @@ def test_a_second_writer_of_a_run_folder_is_refused(tmp_path: Path, tiny_kinds) 
     out.mkdir()
     with FileLock(out / LOCK_NAME):  # another `train` holds the folder
         with pytest.raises(MepfrnnError, match="being written by another training run"):
-            train(tiny.tiny_world(), "tiny", config(tmp_path), out, progress=False)
+            train(tiny.tiny_world(), "tiny", config(tmp_path), out)
     assert not has_run(out)  # the refused run wrote nothing
-    result = train(tiny.tiny_world(), "tiny", config(tmp_path), out, progress=False)
+    result = train(tiny.tiny_world(), "tiny", config(tmp_path), out)
     assert result.epochs == 2  # once free, the folder trains
 
 
@@ -556,14 +553,14 @@ def test_a_kill_between_first_checkpoint_and_last_pt_is_resumable(
 
     monkeypatch.setattr(train_module, "_save_last", dying_save_last)
     with pytest.raises(KeyboardInterrupt):
-        train(world, "tiny", config(tmp_path, epochs=2), out, progress=False)
+        train(world, "tiny", config(tmp_path, epochs=2), out)
     monkeypatch.setattr(train_module, "_save_last", real_save_last)
     assert calls == [0, 1]
     best_before = read_manifest(out).best
     weights_before = (out / "weights.pt").read_bytes()
     with pytest.raises(MepfrnnError, match="already holds a training run"):
-        train(world, "tiny", config(tmp_path, epochs=2), out, progress=False)
-    result = train(world, "tiny", config(tmp_path, epochs=2), out, resume=True, progress=False)
+        train(world, "tiny", config(tmp_path, epochs=2), out)
+    result = train(world, "tiny", config(tmp_path, epochs=2), out, resume=True)
     assert result.epochs == 2
     assert [line["epoch"] for line in metrics(out)] == [1, 2]
     after = read_manifest(out).best

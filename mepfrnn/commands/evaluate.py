@@ -153,12 +153,7 @@ def run(args: argparse.Namespace) -> int:
         )
     evaluations: list[FilterEvaluation] = []
     for spec, filt in zip(table1_specs + table2_specs, filters, strict=True):
-        with Progress(1, f"{filt.name}", force=args.progress) as bar:
-
-            def progress(done: int, total: int, bar: Progress = bar) -> None:
-                bar.total = total
-                bar.update(done)
-
+        with Progress(1, f"{filt.name}", force=args.progress, unit="batch") as bar:
             evaluations.append(
                 evaluate_filter(
                     filt,
@@ -167,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
                     batch_size=args.batch_size,
                     seed=args.seed,
                     timing_trajectories=args.timing_trajectories,
-                    progress=progress,
+                    progress=bar,
                 )
             )
     first = evaluations[: len(table1_specs)]

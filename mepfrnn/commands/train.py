@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from mepfrnn.checkpoint import CHECKPOINTS_DIR, model_class
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.paths import shipped
+from mepfrnn.progress import Bars
 from mepfrnn.ssm import SimConfig
 from mepfrnn.train import (
     FAST_RECIPE,
@@ -310,16 +311,23 @@ def print_epoch(line: EpochMetrics, total: int) -> None:
 def run_job(job: Job, stop: threading.Event, quiet: bool, force: bool) -> TrainResult:
     action = "resuming" if job.resume else "training"
     print(f"{action} {job.kind} on {job.world.name} into {job.out}", flush=True)
-    return train(
-        job.world,
-        job.kind,
-        job.config,
-        job.out,
-        resume=job.resume,
-        on_epoch=None if quiet else lambda line: print_epoch(line, job.config.epochs),
-        stop=stop,
-        overwrite=force or not job.resume,
-    )
+    # One bar per epoch, on a terminal (numbered within this invocation: a resumed run's
+    # epoch count comes with the per-epoch lines).
+    bars = Bars(lambda n: f"{job.kind} epoch {n}")
+    try:
+        return train(
+            job.world,
+            job.kind,
+            job.config,
+            job.out,
+            resume=job.resume,
+            progress=None if quiet else bars,
+            on_epoch=None if quiet else lambda line: print_epoch(line, job.config.epochs),
+            stop=stop,
+            overwrite=force or not job.resume,
+        )
+    finally:
+        bars.close()
 
 
 def is_complete(job: Job) -> bool:
