@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up the project's virtual environment in .venv, from nothing: create it with python3 when
 # missing, install torch 2.13.0 (the CPU build this machine keeps on disk; a plain `torch` would
-# pull a multi-GB CUDA build), then the package itself, editable, with its dev extra.
+# pull a multi-GB CUDA build), then the package itself, editable, with its dev and cluster (Ray) extras.
 # Idempotent and quick when nothing changed: a stamp in .venv holds the hash of pyproject.toml
 # and of this script, and the install is skipped while it matches and mepfrnn imports from here.
 set -euo pipefail
@@ -43,8 +43,8 @@ if [ "$installed_torch" != "$TORCH_VERSION" ]; then
     echo "bootstrap: installing torch==$TORCH_VERSION"
     "$PY" -m pip install --quiet --progress-bar off "torch==$TORCH_VERSION"
 fi
-echo "bootstrap: installing mepfrnn (editable, with dev extra)"
-"$PY" -m pip install --quiet --progress-bar off -e '.[dev]'
+echo "bootstrap: installing mepfrnn (editable, with the dev and cluster extras)"
+"$PY" -m pip install --quiet --progress-bar off -e '.[dev,cluster]'
 "$PY" -c 'import mepfrnn, torch' # fail here, not later, if the install is broken
 echo "$want" >"$STAMP"
 echo "bootstrap: ready ($("$PY" -c 'import torch; print("torch", torch.__version__)'))"

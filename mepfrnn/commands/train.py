@@ -82,6 +82,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--model-args", metavar="JSON", help="model config overrides as a JSON object"
     )
     parser.add_argument("--quiet", action="store_true", help="no per-epoch lines on stdout")
+    parser.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help="with --recipe: run every run as a Ray task (a local Ray, or the cluster at "
+        "ADDRESS); needs pip install 'mepfrnn[cluster]'",
+    )
     group = parser.add_argument_group("training config (TrainConfig; defaults are the paper's)")
     for name, field in TrainConfig.model_fields.items():
         if name in SPECIAL_FIELDS:
@@ -364,6 +373,23 @@ def run_jobs(jobs: list[Job], args: argparse.Namespace) -> int:
     return 0
 
 
+def run_jobs_on_ray(jobs: list[Job], args: argparse.Namespace) -> int:
+    """The recipe's unfinished runs as Ray tasks (mepfrnn.cluster); exit 1 if any failed."""
+    from mepfrnn.cluster import RayRun, require_ray, run_on_ray
+
+    require_ray()  # a missing extra is one line before anything else happens
+    runs = []
+    for job in jobs:
+        if job.resume and is_complete(job):
+            print(f"{job.out}: already complete, skipped", flush=True)
+            continue
+        runs.append(RayRun(job.world, job.kind, job.config, job.out, job.resume))
+    outcomes = run_on_ray(runs, args.ray or None)
+    failed = [o for o in outcomes if o.error is not None]
+    print(f"Ray: {len(outcomes) - len(failed)} runs done, {len(failed)} failed", flush=True)
+    return 1 if failed else 0
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         if args.resume and args.force:
@@ -371,7 +397,11 @@ def run(args: argparse.Namespace) -> int:
         overrides = cli_overrides(args)
         if args.recipe_world and not args.recipe:
             raise MepfrnnError("--recipe-world needs --recipe")
+        if args.ray is not None and not args.recipe:
+            raise MepfrnnError("--ray runs the runs of a recipe: give --recipe")
         jobs = recipe_jobs(args, overrides) if args.recipe else [single_job(args, overrides)]
+        if args.ray is not None:
+            return run_jobs_on_ray(jobs, args)
         return run_jobs(jobs, args)
     except (MepfrnnError, KeyboardInterrupt):
         raise

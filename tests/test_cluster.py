@@ -1,0 +1,65 @@
+"""Recipes on Ray (mepfrnn.cluster): a local Ray runs a two-run recipe of tiny budgets end to
+end; every finished run's files come back into its own folder, loadable, and a resume of the
+same recipe on Ray continues each run instead of starting over."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from mepfrnn.checkpoint import load_checkpoint
+from mepfrnn.cli import main
+from mepfrnn.train import read_run
+
+ray = pytest.importorskip("ray")
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def recipe(tmp_path: Path, epochs: int) -> Path:
+    defaults = {
+        "train_size": 16,
+        "val_size": 8,
+        "batch_size": 8,
+        "threads": 1,
+        "epochs": epochs,
+        "sim": {"steps": 8},
+        "data_dir": str(tmp_path / "data"),
+    }
+    runs = [
+        {"world": "world10", "model": "mepfrnn", "out": str(tmp_path / "a")},
+        {"world": "labyrinth", "model": "mepfrnn", "out": str(tmp_path / "b")},
+    ]
+    path = tmp_path / "recipe.json"
+    path.write_text(json.dumps({"defaults": defaults, "runs": runs}))
+    return path
+
+
+def test_a_recipe_runs_on_ray_and_its_checkpoints_come_back(
+    tmp_path: Path, local_ray: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["train", "--recipe", str(recipe(tmp_path, 1)), "--ray"]) == 0
+    out = capsys.readouterr().out
+    assert "Ray: 2 runs done, 0 failed" in out
+    for name, world in (("a", "world10"), ("b", "labyrinth")):
+        model, manifest = load_checkpoint(tmp_path / name)
+        assert manifest.world_name == world and manifest.epochs == 1
+        assert read_run(tmp_path / name).epoch == 1
+    # --resume with more epochs continues both runs on Ray from their committed state.
+    args = ["train", "--recipe", str(recipe(tmp_path, 2)), "--ray", "--resume"]
+    assert main(args) == 0
+    assert [read_run(tmp_path / n).epoch for n in ("a", "b")] == [2, 2]
+    lines = (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["epoch"] for line in lines] == [1, 2]
+
+
+def test_ray_needs_a_recipe(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", "--world", "world10", "--model", "mepfrnn", "--ray"]) == 2
+    assert "--ray runs the runs of a recipe" in capsys.readouterr().err
