@@ -25,6 +25,7 @@ COMMANDS = [
     "failures",
     "serve",
     "evaluate",
+    "sweep",
     "bench",
 ]
 

@@ -63,3 +63,28 @@ def test_a_recipe_runs_on_ray_and_its_checkpoints_come_back(
 def test_ray_needs_a_recipe(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["train", "--world", "world10", "--model", "mepfrnn", "--ray"]) == 2
     assert "--ray runs the runs of a recipe" in capsys.readouterr().err
+
+
+def test_a_two_trial_sweep_writes_the_best_trial_as_a_checkpoint(
+    tmp_path: Path, local_ray: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["sweep", "--world", "world10", "--model", "mepfrnn", "--grid", "lr=1e-4,3e-3"]
+    args += ["--set", "epochs=2", "--set", "train_size=16", "--set", "val_size=8"]
+    args += ["--set", "batch_size=8", "--set", 'sim={"steps": 8}']
+    args += ["--out", str(tmp_path / "best"), "--storage", str(tmp_path / "tune")]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert out.count("best val MSE_c") == 2 and "best: {'lr':" in out
+    model, manifest = load_checkpoint(tmp_path / "best")
+    best_lr = float(out.split("best: {'lr': ")[1].split("}")[0])
+    assert manifest.train_config["lr"] == best_lr
+    assert (tmp_path / "best" / "metrics.jsonl").is_file()
+
+
+def test_sweep_options_are_checked_before_anything_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["sweep", "--world", "world10", "--model", "mepfrnn", "--grid", "learning=1,2"]
+    assert main([*args, "--out", "x"]) == 2
+    assert "'learning' is not a training option" in capsys.readouterr().err
+    args = ["sweep", "--world", "world10", "--model", "mepfrnn", "--grid", "lr=-1,2"]
+    assert main([*args, "--out", "x"]) == 2
+    assert "sweep options" in capsys.readouterr().err
