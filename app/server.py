@@ -12,6 +12,7 @@ import gc
 import logging
 import math
 import threading
+import weakref
 
 import viser
 
@@ -25,13 +26,67 @@ from mepfrnn.memory import release_free_memory
 
 log = logging.getLogger(__name__)
 
-#: Seconds after a tab closes before its memory is collected and handed back.
+#: Seconds between the collections that free closed tabs and hand their memory back, and how
+#: many rounds to wait for a closed tab to become unreachable before reporting it as leaked.
 RECLAIM_DELAY_S = 2.0
+RECLAIM_ROUNDS = 30
 
 
-def _reclaim_memory() -> None:
-    gc.collect()
-    release_free_memory()
+class Reclaimer:
+    """Frees closed tabs and hands their memory back to the system.
+
+    A tab is a web of cycles (handles, callbacks) that only the cycle collector frees, and it
+    stays reachable for a while after it closed: its threads finish their last step, and GUI
+    events its browser sent before leaving may still wait in viser's thread pool (each holds
+    the tab; a closed tab ignores them). So every ``RECLAIM_DELAY_S`` this collects and trims
+    (``malloc_trim``) until every closed tab it watches is gone; one still reachable after
+    ``RECLAIM_ROUNDS`` rounds is logged as a leak."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._closed: list[tuple[weakref.ref[Tab], int]] = []  # (tab, client id)
+        self._rounds = 0
+        self._timer: threading.Timer | None = None
+
+    @property
+    def pending(self) -> int:
+        """Closed tabs not freed yet."""
+        with self._lock:
+            return sum(1 for ref, _ in self._closed if ref() is not None)
+
+    def add(self, tab: Tab) -> None:
+        with self._lock:
+            self._closed.append((weakref.ref(tab), tab.client.client_id))
+            self._rounds = 0
+            if self._timer is None:
+                self._schedule()
+
+    def _schedule(self) -> None:  # under self._lock
+        self._timer = threading.Timer(RECLAIM_DELAY_S, self._run)
+        self._timer.daemon = True
+        self._timer.start()
+
+    def _run(self) -> None:
+        gc.collect()
+        release_free_memory()
+        with self._lock:
+            self._closed = [(ref, cid) for ref, cid in self._closed if ref() is not None]
+            self._rounds += 1
+            leaked = self._closed if self._rounds >= RECLAIM_ROUNDS else []
+            if leaked:
+                self._closed = []
+            if self._closed:
+                self._schedule()
+            else:
+                self._timer = None
+        for _, cid in leaked:
+            log.warning("the tab of client %s is still referenced after it closed", cid)
+
+    def cancel(self) -> None:
+        with self._lock:
+            if self._timer is not None:
+                self._timer.cancel()
+            self._timer = None
 
 
 class Lab:
@@ -59,6 +114,9 @@ class Lab:
         )
         self.tabs: dict[int, Tab] = {}
         self._tabs_lock = threading.Lock()
+        self._opening: set[int] = set()  # clients whose tab is being built
+        self._left: set[int] = set()  # ... of those, the ones whose browser already left
+        self.reclaimer = Reclaimer()
         self._stop = threading.Event()
         self._known_world_errors = dict(self.worlds.errors())
         self._known_checkpoint_errors = dict(self.checkpoints.errors())
@@ -100,25 +158,50 @@ class Lab:
 
     # --- tabs -------------------------------------------------------------------------------
 
-    def _connect(self, client: viser.ClientHandle) -> None:
+    # Both run on viser's event loop, in the order the connection opened and closed: viser
+    # runs plain callbacks on its thread pool, where a disconnect waits behind every GUI event
+    # still queued there (a browser that stepped fast leaves hundreds) and can even overtake
+    # the tab's construction, which then outlived its browser for good. Building and closing
+    # a tab block, so each gets a thread of its own.
+
+    async def _connect(self, client: viser.ClientHandle) -> None:
+        with self._tabs_lock:
+            self._opening.add(client.client_id)
+        threading.Thread(
+            target=self._open_tab, args=(client,), name="lab-open-tab", daemon=True
+        ).start()
+
+    async def _disconnect(self, client: viser.ClientHandle) -> None:
+        with self._tabs_lock:
+            tab = self.tabs.pop(client.client_id, None)
+            if tab is None and client.client_id in self._opening:
+                self._left.add(client.client_id)  # _open_tab closes it once built
+        if tab is not None:
+            self._retire(tab)
+
+    def _open_tab(self, client: viser.ClientHandle) -> None:
+        tab = None
         try:
             tab = Tab(self, client)
         except Exception:
             log.exception("could not set up a tab for client %s", client.client_id)
-            return
         with self._tabs_lock:
-            self.tabs[client.client_id] = tab
+            self._opening.discard(client.client_id)
+            left = client.client_id in self._left
+            self._left.discard(client.client_id)
+            if tab is not None and not left:
+                self.tabs[client.client_id] = tab
+        if tab is not None and left:
+            self._close_tab(tab)
 
-    def _disconnect(self, client: viser.ClientHandle) -> None:
-        with self._tabs_lock:
-            tab = self.tabs.pop(client.client_id, None)
-        if tab is not None:
-            tab.close()
-            # A tab is a web of cycles (handles, callbacks) and its threads finish their last
-            # step after close(): collect it a moment later, then give the memory back.
-            timer = threading.Timer(RECLAIM_DELAY_S, _reclaim_memory)
-            timer.daemon = True
-            timer.start()
+    def _retire(self, tab: Tab) -> None:
+        threading.Thread(
+            target=self._close_tab, args=(tab,), name="lab-close-tab", daemon=True
+        ).start()
+
+    def _close_tab(self, tab: Tab) -> None:
+        tab.close()
+        self.reclaimer.add(tab)
 
     def tab_list(self) -> list[Tab]:
         with self._tabs_lock:
@@ -185,4 +268,5 @@ class Lab:
         if end_jobs:
             self.jobs.shutdown()
         self.server.stop()
+        self.reclaimer.cancel()
         self._monitor.join(timeout=5)

@@ -8,8 +8,10 @@ import json
 import shutil
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
+import weakref
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -384,6 +386,52 @@ def test_extension_panels_get_frames_in_the_same_batch(lab: Lab) -> None:
             b.client.close()
     finally:
         _PANELS.remove(Probe)
+
+
+# --- closing tabs ---------------------------------------------------------------------------
+
+
+def test_a_closed_tab_is_freed(lab: Lab) -> None:
+    """Nothing keeps a tab alive once its browser left: the reclaimer collects it."""
+    b = open_tab(lab)
+    tab, client_id = weakref.ref(b.tab), b.tab.client.client_id
+    b.tab.controls.stepper.value = FORWARD  # a step, so the tab has drawn and recorded some
+    b.client.close()
+    del b
+    assert wait_for(lambda: client_id not in lab.tabs)
+    assert wait_for(lambda: tab() is None, timeout=30), "the closed tab is still referenced"
+
+
+def test_a_tab_whose_browser_left_while_it_was_built_is_closed(lab: Lab) -> None:
+    """A browser that leaves before its tab is built (a reload during a slow start) must not
+    leave a tab, its threads and its memory behind for good."""
+    building, release, closed = threading.Event(), threading.Event(), threading.Event()
+
+    class Slow(Panel):
+        title = "Slow"
+
+        def build(self) -> None:
+            building.set()
+            release.wait(30)
+
+        def close(self) -> None:
+            closed.set()
+
+    before = set(lab.tabs)
+    _PANELS.append(Slow)
+    try:
+        clients = set(lab.server.get_clients())
+        client = HeadlessClient("127.0.0.1", lab.port)
+        assert building.wait(30), "the tab was never built"
+        ours = set(lab.server.get_clients()) - clients
+        client.close()
+        assert wait_for(lambda: not ours & set(lab.server.get_clients())), "still connected"
+        release.set()
+        assert closed.wait(15), "the tab of a browser that left was never closed"
+        assert wait_for(lambda: set(lab.tabs) <= before)
+    finally:
+        release.set()
+        _PANELS.remove(Slow)
 
 
 # --- training -------------------------------------------------------------------------------
