@@ -7,7 +7,8 @@ any worker) and trains in a temporary folder of its own; the files it ends with 
 driver and are written into the run's ``out`` folder through the same atomic writer as local
 runs, so no shared file system is needed. A task that fails or whose worker dies is retried once
 (Ray's ``max_retries``/``retry_exceptions``); a run that still fails is reported and the others go
-on. Each run's per-epoch lines are printed by its worker and forwarded by Ray, prefixed with the
+on. ``mepfrnn evaluate --all --ray`` spreads the worlds the same way (one task per world). Each
+run's per-epoch lines are printed by its worker and forwarded by Ray, prefixed with the
 run; the driver prints every run as it finishes.
 
 Point it at a cluster with ``--ray ADDRESS`` (``ray start --head`` on one machine,
@@ -17,7 +18,7 @@ Point it at a cluster with ``--ray ADDRESS`` (``ray start --head`` on one machin
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -166,3 +167,35 @@ def _write_back(files: dict[str, bytes], out: Path) -> None:
         unpack(files, out)
     finally:
         lock.release()
+
+
+def evaluate_task(world_json: str, config_json: str) -> Any:
+    """What a Ray worker runs for ``evaluate --all --ray``: one world's tables."""
+    from mepfrnn.results import ResultsConfig, evaluate_world
+
+    world = world_from_json(world_json, "Ray task (world)")
+    config = ResultsConfig.model_validate_json(config_json)
+    return evaluate_world(world, config, lambda line: print(f"{world.name}: {line}", flush=True))
+
+
+def evaluate_on_ray(worlds: Sequence[World], config: Any, address: str | None) -> Iterator[Any]:
+    """:func:`mepfrnn.results.evaluate_world` of every world as a Ray task, yielding each
+    world's results as it finishes (a failed world raises after the retry). Workers read the
+    checkpoints at ``config.checkpoints`` (the same path on every machine, or the shipped ones
+    of an installed mepfrnn)."""
+    ray = require_ray()
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=True)
+    task = ray.remote(evaluate_task).options(
+        num_cpus=1, max_retries=1, retry_exceptions=True, name="evaluate world"
+    )
+    config_json = config.model_dump_json()
+    pending = {task.remote(world.to_json(), config_json): world for world in worlds}
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        world = pending.pop(done[0])
+        try:
+            yield ray.get(done[0])
+        except Exception as error:
+            message = " ".join(str(error).split())[-300:] or type(error).__name__
+            raise MepfrnnError(f"evaluating {world.name} on Ray failed: {message}") from None

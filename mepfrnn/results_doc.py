@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import csv
 import io
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from mepfrnn.atomic import atomic_write_text
@@ -471,10 +471,12 @@ def generate(
     docs_dir: Path = DOCS_DIR,
     plot: bool = True,
     log: Log | None = None,
+    ray_address: str | None = None,
 ) -> list[Path]:
     """Evaluate ``worlds`` (default: every shipped world), save each world's JSON as soon as
     it is done, then render the document from the saved results of every shipped world (so
-    re-evaluating one world keeps the others' tables)."""
+    re-evaluating one world keeps the others' tables). ``ray_address`` (``""``: a local Ray)
+    evaluates the worlds as Ray tasks (mepfrnn.cluster) instead of one after the other."""
     config = config or ResultsConfig()
     docs_dir = Path(docs_dir)
     files_dir = docs_dir / FILES_DIR
@@ -488,13 +490,20 @@ def generate(
 
         require_matplotlib()
     fresh: dict[str, WorldResults] = {}
-    for world in world_models:
-        results = evaluate_world(world, config, log)
+    if ray_address is not None:
+        from mepfrnn.cluster import evaluate_on_ray
+
+        evaluations: Iterable[WorldResults] = evaluate_on_ray(
+            world_models, config, ray_address or None
+        )
+    else:
+        evaluations = (evaluate_world(world, config, log) for world in world_models)
+    for results in evaluations:  # each world saved as soon as it is done
         try:
-            atomic_write_text(files_dir / f"{world.name}.json", results_json(results))
+            atomic_write_text(files_dir / f"{results.world}.json", results_json(results))
         except OSError as error:
             raise MepfrnnError(f"cannot write results to {files_dir}: {error}") from None
-        fresh[world.name] = results
+        fresh[results.world] = results
     everything: list[WorldResults] = []
     order = shipped_world_names() + [n for n in fresh if n not in shipped_world_names()]
     for name in order:

@@ -88,3 +88,27 @@ def test_sweep_options_are_checked_before_anything_runs(capsys: pytest.CaptureFi
     args = ["sweep", "--world", "world10", "--model", "mepfrnn", "--grid", "lr=-1,2"]
     assert main([*args, "--out", "x"]) == 2
     assert "sweep options" in capsys.readouterr().err
+
+
+def test_evaluate_all_on_ray_writes_every_world(tmp_path: Path, local_ray: None) -> None:
+    """Two worlds evaluated as Ray tasks end in the same results files and document as a
+    local run writes."""
+    from mepfrnn.results import ResultsConfig, load_results
+    from mepfrnn.results_doc import generate
+
+    config = ResultsConfig(
+        test_size=6,
+        sweep_test_size=3,
+        timing_trajectories=1,
+        checkpoints=tmp_path / "no-checkpoints",
+        data_dir=tmp_path / "data",
+        classical=("pf:50",),
+        sweep=("pf:50",),
+    )
+    docs = tmp_path / "docs"
+    generate(["world10", "labyrinth"], config, docs, plot=False, ray_address="")
+    for world in ("world10", "labyrinth"):
+        saved = load_results(docs / "results" / f"{world}.json")
+        assert saved.world == world and saved.test_size == 6
+    text = (docs / "results.md").read_text()
+    assert "### Table 1: world10" in text and "### Table 1: labyrinth" in text

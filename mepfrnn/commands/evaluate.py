@@ -115,12 +115,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     group.add_argument("--docs", type=Path, default=DOCS_DIR, help=f"docs folder ({DOCS_DIR}/)")
     group.add_argument("--no-plot", action="store_true", help="skip the PNG plots")
+    group.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help="evaluate the worlds as Ray tasks (a local Ray, or the cluster at ADDRESS); "
+        "needs pip install 'mepfrnn[cluster]'",
+    )
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.all:
         return run_all(args)
+    if args.ray is not None:
+        raise MepfrnnError("--ray spreads the worlds of --all: give --all")
     if args.world is None:
         raise MepfrnnError("give --world WORLD (or --all for the tables of every shipped world)")
     if not args.filters and not args.sweep:
@@ -211,6 +222,7 @@ def run_all(args: argparse.Namespace) -> int:
         args.docs,
         plot=not args.no_plot,
         log=lambda line: print(line, flush=True),
+        ray_address=args.ray,
     )
     print(f"written: {', '.join(str(path) for path in written)}")
     return 0
