@@ -54,9 +54,8 @@ from mepfrnn.lab.panels import Panel, register_panel
 from mepfrnn.lab.scene import (
     BEACON_COLOR,
     BORDER_COLOR,
-    FLOOR_COLOR,
-    GRID_COLOR,
     WALL_COLOR,
+    add_floor,
     top_down_pose,
 )
 from mepfrnn.lab.session import Frame
@@ -634,27 +633,7 @@ class EditorPanel(Panel):
         scene.remove_by_name(self.node("draft"))
         self._handles.clear()
         scene.add_frame(self.node("draft"), show_axes=False, position=(self._offset, 0.0, 0.0))
-        vertices, faces = floor_mesh(w, h)
-        scene.add_mesh_simple(
-            self.node("draft/floor"),
-            vertices,
-            faces,
-            color=FLOOR_COLOR,
-            flat_shading=True,
-            cast_shadow=False,
-            receive_shadow=False,
-        )
-        scene.add_grid(
-            self.node("draft/grid"),
-            width=w,
-            height=h,
-            cell_size=1.0,
-            section_size=1.0,
-            cell_color=GRID_COLOR,
-            section_color=GRID_COLOR,
-            shadow_opacity=0.0,
-            position=(w / 2, h / 2, 0.003),
-        )
+        add_floor(scene, self.node("draft"), w, h)
         scene.add_line_segments(
             self.node("draft/border"),
             rectangle_outline(w, h, WALL_Z + 0.01),

@@ -221,6 +221,32 @@ class _FilterNodes:
         self.scene.remove_by_name(self.root)
 
 
+def add_floor(scene: viser.SceneApi, prefix: str, width: int, height: int) -> None:
+    """The floor of a ``width`` x ``height`` world and its unit grid, as ``prefix/floor`` and
+    ``prefix/grid`` (the Lab's world and the editor's draft look the same)."""
+    vertices, faces = floor_mesh(width, height)
+    scene.add_mesh_simple(
+        f"{prefix}/floor",
+        vertices,
+        faces,
+        color=FLOOR_COLOR,
+        cast_shadow=False,
+        receive_shadow=False,
+        flat_shading=True,
+    )
+    scene.add_grid(
+        f"{prefix}/grid",
+        width=width,
+        height=height,
+        cell_size=1.0,
+        section_size=1.0,
+        cell_color=GRID_COLOR,
+        section_color=GRID_COLOR,
+        shadow_opacity=0.0,
+        position=(width / 2, height / 2, 0.003),
+    )
+
+
 class SceneView:
     """One tab's scene: :meth:`show_world` once per world, :meth:`draw` once per frame."""
 
@@ -244,27 +270,7 @@ class SceneView:
         self.world, self.style = world, Style.for_world(world)
         w, h = world.width, world.height
         s = self.scene
-        vertices, faces = floor_mesh(w, h)
-        s.add_mesh_simple(
-            "/world/floor",
-            vertices,
-            faces,
-            color=FLOOR_COLOR,
-            cast_shadow=False,
-            receive_shadow=False,
-            flat_shading=True,
-        )
-        s.add_grid(
-            "/world/grid",
-            width=w,
-            height=h,
-            cell_size=1.0,
-            section_size=1.0,
-            cell_color=GRID_COLOR,
-            section_color=GRID_COLOR,
-            shadow_opacity=0.0,
-            position=(w / 2, h / 2, 0.003),
-        )
+        add_floor(s, "/world", w, h)
         vertices, faces = block_mesh(world.blocked, WALL_HEIGHT)
         if len(faces):
             s.add_mesh_simple(
