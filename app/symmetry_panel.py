@@ -109,6 +109,21 @@ def update_curves(curves: list[AmbiguityCurve]) -> None:
             jobs.append((curve, *span))
     if not jobs:
         return
+    # One call per cloud size: padding a 50-particle cloud to a 100 000-particle one would
+    # make the small clouds cost as much as the large one.
+    sizes = sorted({curve.track.particles.shape[1] for curve, _, _ in jobs})  # type: ignore[union-attr]
+    if len(sizes) > 1 and sizes[-1] > PAD_LIMIT:
+        for size in sizes:
+            _update_group([job for job in jobs if job[0].track.particles.shape[1] == size])  # type: ignore[union-attr]
+        return
+    _update_group(jobs)
+
+
+#: Clouds are padded to one size for a single find_modes call only up to this many particles.
+PAD_LIMIT = 5000
+
+
+def _update_group(jobs: list[tuple[AmbiguityCurve, int, int]]) -> None:
     k = max(curve.track.particles.shape[1] for curve, _, _ in jobs)  # type: ignore[union-attr]
     poses, weights = [], []
     for curve, lo, hi in jobs:

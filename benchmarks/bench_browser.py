@@ -1,0 +1,114 @@
+"""Speed of the lab in a real browser: headless Chromium (Debian's, software WebGL) driven by
+Playwright, connected to an in-process lab server (issue 12).
+
+Three figures, each printed on its own line:
+
+* ``first step``: seconds from ``page.goto`` to the page showing "step 1 / T" (the server
+  has built the tab, drawn the first step and the browser has rendered the numbers);
+* ``live``: steps per second stepping 1..N with every filter on (PF 200, MKF 50 and each
+  neural kind with a checkpoint of the world; prefetch off, so every step runs every filter,
+  is drawn, serialised and sent to the browser), the browser's rendering included: the run
+  ends when the page shows the last step;
+* ``live, PF 100 000``: the same with the PF at 100 000 particles.
+
+    .venv/bin/python benchmarks/bench_browser.py [--world world27] [--steps 60] [--json]
+
+Needs Chromium at /usr/bin/chromium (``scripts/install-browser.sh``) and Playwright.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+
+from lab_client import wait_for  # noqa: E402
+
+from mepfrnn.lab.server import Lab, LabConfig  # noqa: E402
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-sync"]
+
+
+def _shows_step(page, t: int, steps: int) -> None:  # type: ignore[no-untyped-def]
+    page.wait_for_function(
+        f"() => /step\\s*{t}\\s*\\/\\s*{steps}\\b/.test(document.body.innerText)",
+        timeout=120_000,
+        polling=20,
+    )
+
+
+def _live(page, tab, steps: int) -> float:  # type: ignore[no-untyped-def]
+    """Steps per second over steps 2..steps+1, computed and drawn live, as the page shows."""
+    session = tab.session
+    with session.lock:
+        session.new_trajectory(session.trajectory.seed)  # nothing recorded ahead
+    _shows_step(page, 1, session.steps)
+    start = time.perf_counter()
+    for _ in range(steps):
+        session.step(+1)
+    _shows_step(page, steps + 1, session.steps)
+    return steps / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--world", default="world27")
+    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--checkpoints", type=Path, default=ROOT / "checkpoints")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    from playwright.sync_api import sync_playwright
+
+    results: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        lab = Lab(
+            LabConfig(
+                port=0,
+                checkpoints_dir=args.checkpoints,
+                logs_dir=Path(tmp) / "logs",
+                default_world=args.world,
+                prefetch=False,
+            )
+        )
+        try:
+            with sync_playwright() as playwright:
+                context = playwright.chromium.launch_persistent_context(
+                    str(Path(tmp) / "profile"),
+                    executable_path=str(CHROMIUM),
+                    headless=True,
+                    args=ARGS,
+                    viewport={"width": 1600, "height": 1000},
+                )
+                page = context.new_page()
+                start = time.perf_counter()
+                page.goto(f"http://127.0.0.1:{lab.port}/", timeout=120_000)
+                wait_for(lambda: lab.tabs, timeout=120)
+                tab = next(iter(lab.tabs.values()))
+                _shows_step(page, 1, tab.session.steps)
+                results["first_step_s"] = time.perf_counter() - start
+                names = [t.label for t in tab.session.tracks.values()]
+                results["live_steps_per_s"] = _live(page, tab, args.steps)
+                with tab.session.lock:
+                    tab.controls.slots["pf"].particles.value = 100_000
+                results["live_pf100k_steps_per_s"] = _live(page, tab, args.steps)
+                context.close()
+        finally:
+            lab.stop()
+    if args.json:
+        print(json.dumps({"world": args.world, "filters": names, **results}))
+        return
+    print(f"filters on {args.world}: {', '.join(names)}")
+    print(f"first step {results['first_step_s']:.2f} s after page load (target <= 2 s)")
+    print(f"live {results['live_steps_per_s']:.1f} steps/s (target >= 30)")
+    print(f"live, PF 100 000: {results['live_pf100k_steps_per_s']:.1f} steps/s (target >= 10)")
+
+
+if __name__ == "__main__":
+    main()
