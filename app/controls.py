@@ -26,6 +26,7 @@ from mepfrnn.errors import MepfrnnError
 from mepfrnn.explain import weight_histogram
 from mepfrnn.kinds import title
 from mepfrnn.lab.filters import particle_range
+from mepfrnn.lab.keys import shortcuts_html
 from mepfrnn.lab.legend import LegendFilter, legend_html
 from mepfrnn.lab.panels import PanelContext
 from mepfrnn.lab.playback import MAX_SPEED, MIN_SPEED
@@ -40,6 +41,18 @@ NO_NATIVE = "(none trained on this world)"
 BACK, FORWARD = "◀ Back", "Forward ▶"
 #: The drive buttons and their turns (radians) before the step ahead.
 DRIVE = {"↶ Left": math.radians(30.0), "↑ Ahead": 0.0, "↷ Right": -math.radians(30.0)}
+_LEFT, _AHEAD, _RIGHT = DRIVE
+#: Keyboard shortcuts (mepfrnn.lab.keys): a key clicks the button with one of these labels.
+SHORTCUTS = {
+    " ": ("Play", "Pause"),
+    "ArrowLeft": (BACK,),
+    "ArrowRight": (FORWARD,),
+    "ArrowUp": (_AHEAD,),
+    "w": (_AHEAD,),
+    "a": (_LEFT,),
+    "d": (_RIGHT,),
+}
+SHORTCUTS_HINT = "Keys: space play/pause · ← → step · ↑ or W drive ahead · A D turn"
 #: The Symmetry tab's twin ghosts (the legend lists them while they are drawn).
 TWINS_NODE = "/ext/symmetrypanel/twins"
 #: A typed value is applied once it has not changed for this long (seconds).
@@ -191,6 +204,7 @@ class LabControls:
             self.speed = gui.add_slider(
                 "Speed (steps/s)", MIN_SPEED, MAX_SPEED, 0.5, ctx.player.speed
             )
+            self.keys = gui.add_html(shortcuts_html(SHORTCUTS, SHORTCUTS_HINT))
         with gui.add_folder("Kidnap & drive"):
             self.kidnap = gui.add_button(
                 "Kidnap the robot",

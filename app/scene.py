@@ -79,6 +79,18 @@ class Style:
         return 0.2 * self.unit
 
 
+#: Clouds larger than this are drawn thinned (see :func:`drawn_particles`).
+MAX_DRAWN_PARTICLES = 5000
+
+
+def drawn_stride(count: int) -> int:
+    """A cloud of ``count`` particles draws every n-th one: all up to
+    :data:`MAX_DRAWN_PARTICLES` (n = 1), else a fixed stride, so the drawing does not flicker
+    between redraws. 100 000 arrows on a map are one solid blob and cost the browser seconds
+    per step; 5 000 show the same shape. The filter itself and its numbers use every particle."""
+    return max(1, -(-count // MAX_DRAWN_PARTICLES))
+
+
 def weight_glyphs(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-particle glyph scale and opacity from normalised weights (K,).
 
@@ -188,8 +200,9 @@ class _FilterNodes:
                 self.cloud.remove()
                 self.cloud, self.cloud_size = None, -1
             return
-        p = f.particles
-        scale, opacity = weight_glyphs(f.weights)
+        stride = drawn_stride(len(f.particles))
+        p, w = f.particles[::stride], f.weights[::stride]
+        scale, opacity = weight_glyphs(w)
         positions = np.concatenate([p[:, :2], np.full((len(p), 1), self.z)], axis=1)
         wxyzs = yaw_wxyz(p[:, 2])
         if self.cloud is None or self.cloud_size != len(p):
@@ -404,7 +417,7 @@ class SceneView:
         """Colour a filter's drawn cloud per particle, ``colors`` (K, 3) RGB 0-255, or back
         to the filter's own colour with None (for extension panels, e.g. mode colouring).
         The colours last until the next call or until the cloud is recreated. False when
-        the filter has no drawn cloud of K particles."""
+        the filter has no drawn cloud of K particles (drawn thinned: :func:`drawn_stride`)."""
         nodes = self._filters.get(kind)
         if nodes is None or nodes.cloud is None:
             return False
@@ -412,6 +425,7 @@ class SceneView:
             nodes.cloud.batched_colors = np.asarray(nodes.color, dtype=np.uint8)
             return True
         colors = np.asarray(colors)
+        colors = colors[:: drawn_stride(len(colors))]  # the particles the cloud draws
         if colors.shape != (nodes.cloud_size, 3):
             return False
         nodes.cloud.batched_colors = colors.astype(np.uint8)

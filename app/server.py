@@ -14,15 +14,21 @@ import math
 import threading
 import weakref
 
+import torch
 import viser
 
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.lab.catalog import CheckpointCatalog, WorldCatalog
 from mepfrnn.lab.config import LabConfig
+from mepfrnn.lab.filters import default_slots
+from mepfrnn.lab.icons import warm_icons
+from mepfrnn.lab.panels import panel_classes
 from mepfrnn.lab.scene import configure_lighting, top_down_pose
 from mepfrnn.lab.tab import Tab
 from mepfrnn.lab.training import JobManager, JobState, TrainingJob
 from mepfrnn.memory import release_free_memory
+from mepfrnn.specs import build_filter
+from mepfrnn.symmetry import world_symmetries
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +100,10 @@ class Lab:
 
     def __init__(self, config: LabConfig | None = None) -> None:
         self.config = config or LabConfig()
+        # Every lab step is a batch of one: a second torch thread has nothing to share and
+        # only spins against the browser and training jobs on the same cores (20 steps of
+        # all filters took 7.7 s with 2 threads, 1.2 s with 1; docs/app.md).
+        torch.set_num_threads(1)
         if not self.config.worlds_dir.is_dir() and not self.config.read_only_worlds:
             raise MepfrnnError(f"worlds folder not found: {self.config.worlds_dir}")
         self.worlds = WorldCatalog(
@@ -139,6 +149,8 @@ class Lab:
         self.server.on_client_disconnect(self._disconnect)
         self._monitor = threading.Thread(target=self._watch, name="lab-monitor", daemon=True)
         self._monitor.start()
+        self.warm = threading.Event()  # set when _warm_up is done (the first tab is fast)
+        threading.Thread(target=self._warm_up, name="lab-warm-up", daemon=True).start()
 
     # --- addresses --------------------------------------------------------------------------
 
@@ -155,6 +167,23 @@ class Lab:
     def default_world(self) -> str:
         names = self.worlds.names()
         return self.config.default_world if self.config.default_world in names else names[0]
+
+    def _warm_up(self) -> None:
+        """Do now what the first tab would wait for: read viser's icons, import the panels,
+        find the default world's symmetries and build its classical filters, whose tables are
+        cached per process (together about 3.5 s of a first tab on world27; docs/app.md)."""
+        try:
+            warm_icons()
+            panel_classes()  # imports the panel modules
+            world = self.worlds.get(self.default_world())
+            world_symmetries(world)  # cached per world, as the filter tables
+            for slot in default_slots():
+                if slot.classical and slot.spec is not None and not self._stop.is_set():
+                    build_filter(slot.spec, world, self.config.sim, device=self.config.device)
+        except Exception:  # only a head start: the tab reports what fails when it builds
+            log.debug("warming up failed", exc_info=True)
+        finally:
+            self.warm.set()
 
     # --- tabs -------------------------------------------------------------------------------
 

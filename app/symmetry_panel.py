@@ -32,7 +32,7 @@ from mepfrnn.lab.plots import _Chart, css
 from mepfrnn.lab.scene import WALL_HEIGHT, Style
 from mepfrnn.lab.session import FilterFrame, Frame
 from mepfrnn.lab.text import counted, noun_for
-from mepfrnn.modes import DEFAULT_MAX_MODES, Modes, find_modes, mode_ambiguity
+from mepfrnn.modes import DEFAULT_MAX_MODES, Modes, find_modes, mode_ambiguity, thin
 from mepfrnn.symmetry import Symmetry, twin_poses, world_symmetries
 from mepfrnn.world import World
 
@@ -119,7 +119,9 @@ def update_curves(curves: list[AmbiguityCurve]) -> None:
     _update_group(jobs)
 
 
-#: Clouds are padded to one size for a single find_modes call only up to this many particles.
+#: Clouds are padded to one size for a single find_modes call only up to this many particles;
+#: larger ones are thinned to it first (mepfrnn.modes.thin: mode masses within 1/5 000; with a
+#: PF of 100 000 particles on world27 this tab's step took 11 ms instead of 39).
 PAD_LIMIT = 5000
 
 
@@ -132,7 +134,11 @@ def _update_group(jobs: list[tuple[AmbiguityCurve, int, int]]) -> None:
         poses.append(np.concatenate([p, np.repeat(p[:, :1], pad, axis=1)], axis=1))
         weights.append(np.concatenate([w, np.zeros((len(w), pad), w.dtype)], axis=1))
     modes = find_modes(
-        torch.from_numpy(np.concatenate(poses)), torch.from_numpy(np.concatenate(weights))
+        *thin(
+            torch.from_numpy(np.concatenate(poses)),
+            torch.from_numpy(np.concatenate(weights)),
+            PAD_LIMIT,
+        )
     )
     figures = mode_ambiguity(modes)
     outside, entropy = figures.outside_mass.numpy(), figures.entropy.numpy()

@@ -4,7 +4,9 @@ Playwright, connected to an in-process lab server (issue 12).
 Three figures, each printed on its own line:
 
 * ``first step``: seconds from ``page.goto`` to the page showing "step 1 / T" (the server
-  has built the tab, drawn the first step and the browser has rendered the numbers);
+  has built the tab, drawn the first step and the browser has rendered the numbers); the page
+  is loaded once the server is warm, as ``mepfrnn serve`` prints its address only then (the
+  warm-up time is printed too);
 * ``live``: steps per second stepping 1..N with every filter on (PF 200, MKF 50 and each
   neural kind with a checkpoint of the world; prefetch off, so every step runs every filter,
   is drawn, serialised and sent to the browser), the browser's rendering included: the run
@@ -68,6 +70,7 @@ def main() -> None:
 
     results: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
+        started = time.perf_counter()
         lab = Lab(
             LabConfig(
                 port=0,
@@ -87,6 +90,9 @@ def main() -> None:
                     viewport={"width": 1600, "height": 1000},
                 )
                 page = context.new_page()
+                # As ``mepfrnn serve``, which prints the address once the server is warm.
+                lab.warm.wait(120)
+                results["server_warm_up_s"] = time.perf_counter() - started
                 start = time.perf_counter()
                 page.goto(f"http://127.0.0.1:{lab.port}/", timeout=120_000)
                 wait_for(lambda: lab.tabs, timeout=120)
@@ -105,6 +111,7 @@ def main() -> None:
         print(json.dumps({"world": args.world, "filters": names, **results}))
         return
     print(f"filters on {args.world}: {', '.join(names)}")
+    print(f"server warm {results['server_warm_up_s']:.2f} s after it started")
     print(f"first step {results['first_step_s']:.2f} s after page load (target <= 2 s)")
     print(f"live {results['live_steps_per_s']:.1f} steps/s (target >= 30)")
     print(f"live, PF 100 000: {results['live_pf100k_steps_per_s']:.1f} steps/s (target >= 10)")

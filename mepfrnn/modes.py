@@ -139,6 +139,30 @@ def _density(xy: torch.Tensor, w: torch.Tensor, radius: float) -> torch.Tensor:
     return torch.cat(parts)
 
 
+def thin(
+    particles: torch.Tensor, weights: torch.Tensor | None, size: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """At most ``size`` equally weighted particles per cloud: clouds (..., K, 3) with weights
+    (..., K) of K > ``size`` are resampled systematically with the fixed offset 1/2 (no random
+    numbers, so the same cloud always thins the same way). Any region's weight mass is kept to
+    within 1/``size``; find_modes on the thinned clouds costs a fraction of the full ones (the
+    lab's live figures for a PF of 100 000 particles)."""
+    particles = torch.as_tensor(particles)
+    weights = _check(particles, weights, DEFAULT_RADIUS, DEFAULT_MAX_MODES)
+    lead, k = weights.shape[:-1], weights.shape[-1]
+    n = math.prod(lead)
+    if size < 1:
+        raise MepfrnnError(f"a thinned cloud needs at least 1 particle, not {size}")
+    if k <= size:
+        return particles, weights
+    cdf = _normalise(weights.reshape(n, k)).cumsum(-1)
+    u = ((torch.arange(size, device=cdf.device) + 0.5) / size).expand(n, size).contiguous()
+    picks = torch.searchsorted(cdf, u.to(cdf.dtype)).clamp_max(k - 1)  # (N, size)
+    thinned = particles.reshape(n, k, 3).gather(1, picks[..., None].expand(n, size, 3))
+    equal = torch.full((*lead, size), 1.0 / size, device=cdf.device)
+    return thinned.reshape(*lead, size, 3), equal
+
+
 def find_modes(
     particles: torch.Tensor,
     weights: torch.Tensor | None = None,

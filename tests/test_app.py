@@ -18,11 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from lab_client import HeadlessClient, untrained_checkpoint, wait_for
 from viser import GuiEvent, UploadedFile
 from viser._scene_handles import SceneClickEvent
 
 from mepfrnn.lab.controls import BACK, FORWARD, NO_CHECKPOINT, NO_NATIVE
+from mepfrnn.lab.icons import lab_icons, warm_icons
 from mepfrnn.lab.panels import _PANELS, Panel
 from mepfrnn.lab.server import Lab, LabConfig
 from mepfrnn.lab.session import Frame
@@ -624,3 +626,13 @@ def test_counts_use_the_right_noun_form() -> None:
     assert counted(1, "symmetry") == "1 symmetry" and counted(4, "symmetry") == "4 symmetries"
     text = _twin_text(["identity"], ["exact"], 1)
     assert "**1** twin of" in text and "(1 symmetry)" in text
+
+
+def test_the_server_warms_up_icons_tables_and_one_thread(lab: Lab) -> None:
+    # Names in both forms are found (``Icon.PLAYER_PLAY`` in code, ``icon = "BUG"`` in a
+    # panel class), every one is a real viser icon, and the warm-up has finished.
+    names = lab_icons()
+    assert {"PLAYER_PLAY", "CHART_LINE", "BUG", "PENCIL"} <= names
+    assert warm_icons() == len(names)
+    assert lab.warm.wait(60)
+    assert torch.get_num_threads() == 1  # a lab step is a batch of one

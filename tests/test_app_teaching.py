@@ -17,6 +17,7 @@ from viser import GuiEvent
 
 from mepfrnn.lab.catalog import CheckpointCatalog, WorldCatalog
 from mepfrnn.lab.controls import NO_NATIVE, SETTLE_S
+from mepfrnn.lab.scene import MAX_DRAWN_PARTICLES
 from mepfrnn.lab.server import Lab, LabConfig
 from mepfrnn.lab.session import Session
 from mepfrnn.world import WORLDS_DIR, get_world
@@ -519,7 +520,12 @@ def test_a_pf_with_100000_particles_runs_and_draws(browser: Browser) -> None:
     controls.slots["pf"].particles.value = 100_000
     assert tab.session.slots["pf"].particles == 100_000, tab.notices[-1:]
     controls.time.value = 3
-    assert len(node(tab, "/filters/pf/cloud").batched_positions) == 100_000
+    track = tab.session.tracks["pf"]
+    assert track.particles is not None and track.particles.shape[1] == 100_000
+    # The scene draws every 20th particle (5 000): the same shape at a 20th of the cost.
+    drawn = node(tab, "/filters/pf/cloud").batched_positions
+    assert len(drawn) == MAX_DRAWN_PARTICLES == 5000
+    np.testing.assert_allclose(drawn[:, :2], track.particles[2, ::20, :2], atol=1e-5)
     assert "PF (100000)" in controls.numbers.content
     controls.slots["pf"].particles.value = 200
 

@@ -462,3 +462,37 @@ def test_exports_download_a_png_and_a_csv(chromium: Path, lab: Lab, tmp_path: Pa
         drawn, colours = _drawn_fraction(png)
         assert Image.open(io.BytesIO(png)).size == (1280, 720)
         assert drawn > 0.05 and colours > 20, (drawn, colours)
+
+
+def test_keyboard_shortcuts_step_play_and_drive(chromium: Path, lab: Lab, tmp_path: Path) -> None:
+    with open_page(chromium, lab, tmp_path / "profile", 1600, 1000) as (page, tab, _):
+        page.get_by_text("Keys: space play/pause").first.wait_for(timeout=10_000)
+        page.locator("canvas").last.click(position={"x": 5, "y": 5})  # focus on the page
+        s = tab.session
+        assert s.time == 1
+        for key, expected in (("ArrowRight", 2), ("ArrowRight", 3), ("ArrowLeft", 2)):
+            page.keyboard.press(key)
+            assert wait_for(lambda t=expected: s.time == t, timeout=10), (key, s.time)
+        page.wait_for_function("() => /step\\s*2\\s*\\/\\s*100/.test(document.body.innerText)")
+        # Keys typed into a field are the field's: the seed box takes the arrows.
+        text_box(page, "Seed").click()
+        page.keyboard.press("ArrowRight")
+        time.sleep(0.5)
+        assert s.time == 2
+        page.locator("canvas").last.click(position={"x": 5, "y": 5})
+        page.keyboard.press(" ")
+        assert wait_for(lambda: s.time >= 5, timeout=20), s.time
+        page.get_by_role("button", name="Pause").first.wait_for(timeout=10_000)
+        page.keyboard.press(" ")
+        page.get_by_role("button", name="Play").first.wait_for(timeout=10_000)
+        stopped = s.time
+        time.sleep(0.6)
+        assert s.time == stopped  # paused
+        # Driving: W goes ahead and starts driving by hand; A turns left.
+        page.keyboard.press("w")
+        assert wait_for(lambda: s.driving and s.time == stopped + 1, timeout=10), s.time
+        heading = s.trajectory.states[s.time - 1][2]
+        page.keyboard.press("a")
+        assert wait_for(lambda: s.time == stopped + 2, timeout=10)
+        turned = (s.trajectory.states[s.time - 1][2] - heading + np.pi) % (2 * np.pi) - np.pi
+        assert turned > 0.2  # 30 degrees to the left, give or take the motion noise

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.modes import ambiguity, find_modes
+from mepfrnn.modes import ambiguity, find_modes, thin
 
 
 def _cloud(centre: tuple[float, float], k: int, std: float, seed: int) -> torch.Tensor:
@@ -105,3 +105,28 @@ def test_bad_input_and_filters_without_particles() -> None:
         find_modes(torch.zeros(2, 5, 3), -torch.ones(2, 5))
     with pytest.raises(MepfrnnError):
         find_modes(torch.zeros(2, 5, 3), radius=0.0)
+
+
+def test_thinning_keeps_every_mode_mass_and_is_deterministic() -> None:
+    # Three clouds, one with uneven weights inside it: thinning to 500 of 3 000 particles
+    # keeps each mode's mass within 1/500 and the same modes, and does so the same every time.
+    clouds = [_cloud(c, 1000, 0.2, s) for s, c in enumerate(((2.0, 2.0), (8.0, 2.0), (5.0, 8.0)))]
+    particles = torch.cat(clouds)[None].repeat(2, 1, 1)  # leading dim kept
+    weights = torch.cat([torch.full((1000,), 0.5), torch.linspace(0, 1, 1000), torch.ones(1000)])
+    weights = weights[None].repeat(2, 1)
+    thinned, equal = thin(particles, weights, 500)
+    assert thinned.shape == (2, 500, 3) and equal.shape == (2, 500)
+    assert torch.allclose(equal, torch.full((2, 500), 1 / 500))
+    full, small = find_modes(particles, weights), find_modes(thinned, equal)
+    stray = float(full.mass[0, 3:].sum())  # outlying particles of the full clouds
+    assert stray < 0.01 and int(small.num_modes[0]) == 3
+    tolerance = 1 / 500 + stray
+    assert small.mass[0, :3].tolist() == pytest.approx(full.mass[0, :3].tolist(), abs=tolerance)
+    again, _ = thin(particles, weights, 500)
+    assert torch.equal(thinned, again)
+    # A zero-weight particle is never picked; clouds at or under the size are left as they are.
+    assert not bool((thinned[0] == particles[0, 1000]).all(-1).any())
+    same, w = thin(particles[:, :400], weights[:, :400], 500)
+    assert same.shape == (2, 400, 3) and torch.equal(w, weights[:, :400])
+    with pytest.raises(MepfrnnError, match="at least 1"):
+        thin(particles, weights, 0)

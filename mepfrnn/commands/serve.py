@@ -122,6 +122,7 @@ def serve(args: argparse.Namespace) -> int:
             "the lab and start training jobs",
             file=sys.stderr,
         )
+    lab.warm.wait(60)  # the address is printed once a first tab will open fast
     print(f"mePFRNN lab: {lab.url}  (Ctrl-C stops; running training jobs are ended)", flush=True)
     try:
         while not stop.wait(0.5):
