@@ -6,10 +6,12 @@ current configuration, a fresh instance of it) in the current world on N traject
 background thread of this tab: the GUI and the session stay responsive (the thread never holds
 the session lock while it computes), a progress bar follows the finder's progress callback,
 **Cancel** stops it at its next chunk, and one tab runs one search at a time. Each failure found
-becomes a button (trajectory index, final error, the twin's symmetry, commit step). Clicking one
-regenerates that trajectory exactly (:func:`mepfrnn.failures.failure_trajectory`), replays every
-enabled filter on it with the failure's filter seed (so the searched filter fails the same way)
-and shows the step at which the filter committed to the twin.
+becomes a button (trajectory index, final error, the twin's symmetry, commit step), and so does
+each run *lost elsewhere* (a large final error near no twin; the first :data:`MAX_LISTED` are
+replayed alone by the finder, those lost alone too are listed). Clicking one regenerates that
+trajectory exactly (:func:`mepfrnn.failures.failure_trajectory`), replays every enabled filter on
+it with the run's filter seed (so the searched filter fails the same way) and shows the step at
+which the filter committed to the twin, or from which its error stayed large.
 """
 
 from __future__ import annotations
@@ -28,7 +30,13 @@ import torch
 import viser
 
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.failures import Failure, FailureSearch, failure_trajectory, find_failures
+from mepfrnn.failures import (
+    Failure,
+    FailureSearch,
+    LostRun,
+    failure_trajectory,
+    find_failures,
+)
 from mepfrnn.lab.filters import SlotConfig
 from mepfrnn.lab.history import Trajectory
 from mepfrnn.lab.panels import Panel, register_panel
@@ -45,7 +53,8 @@ MAX_TRAJECTORIES = 5000
 DEFAULT_TRAJECTORIES = 100
 #: Trajectories per filter chunk: small enough for a lively progress bar and a quick cancel.
 CHUNK_SIZE = 32
-#: At most this many failures get a button (the count says how many there are).
+#: At most this many failures, and this many lost runs, get a button (the counts say how many
+#: there are); the finder replays at most this many lost runs alone.
 MAX_LISTED = 40
 NO_FILTER = "(enable a filter in the Lab tab)"
 FAILURE_COLOR = (192, 41, 66)
@@ -114,6 +123,27 @@ def parse_count(value: object) -> int:
     return int(value)
 
 
+def shown_step(run: Failure | LostRun) -> int:
+    """The viewer's time step (1..T) a loaded run opens at: a failure's commit step; a lost
+    run's lost step, or its last step when it never came near the truth (lost step 0, where
+    step 1 would show nothing yet). Both index the estimates from 0, the viewer's step t
+    shows the pose after t steps: hence the + 1."""
+    if isinstance(run, Failure):
+        return run.commit_step + 1
+    return run.lost_step + 1 if run.lost_step > 0 else run.steps
+
+
+def _error_text(error: float | None) -> str:
+    return "diverged" if error is None else f"error {error:.2f}"
+
+
+def lost_label(run: LostRun) -> str:
+    """A lost run's button text: trajectory index, final error and the step from which the
+    error stayed large (seeds in the hint)."""
+    when = f"lost from step {run.lost_step + 1}" if run.lost_step > 0 else "never localized"
+    return f"#{run.index} · lost elsewhere · {_error_text(run.final_error)} · {when}"
+
+
 def failure_label(failure: Failure) -> str:
     """A failure's button text: trajectory index, twin, final error and commit step (as the
     viewer's time step 1..T; the twin's kind and seeds are in the button's hint)."""
@@ -136,11 +166,13 @@ class FailuresPanel(Panel):
         self._thread: threading.Thread | None = None
         self._kinds: dict[str, str] = {}
         self.buttons: list[tuple[viser.GuiButtonHandle, Failure]] = []
-        self.loaded: Failure | None = None
+        self.lost_buttons: list[tuple[viser.GuiButtonHandle, LostRun]] = []
+        self.loaded: Failure | LostRun | None = None
         with gui.add_folder("Search"):
             gui.add_markdown(
                 "Runs the filter on N fresh trajectories of this world and lists those where "
-                "it ended on a wrong **twin** of the true pose."
+                "it ended on a wrong **twin** of the true pose, and those where it got "
+                "**lost elsewhere** (far from the truth and from every twin)."
             )
             self.filter = gui.add_dropdown("Filter", (NO_FILTER,))
             # Text, not a number field: a number field rounds and clamps in the browser
@@ -163,6 +195,9 @@ class FailuresPanel(Panel):
         self.results = gui.add_folder("Failures found")
         with self.results:
             self.summary = gui.add_markdown("")
+        self.lost_folder = gui.add_folder("Lost elsewhere")
+        with self.lost_folder:
+            self.lost_summary = gui.add_markdown("")
         self.run.on_click(lambda _: self._callback(self.start))
         self.cancel.on_click(lambda _: self._callback(self.stop))
 
@@ -191,32 +226,54 @@ class FailuresPanel(Panel):
             self.job.cancel.set()
 
     def on_frame(self, frame: Frame) -> None:
-        """While a loaded failure is shown: the searched filter's estimate -> truth as a
-        line, and the wrong twin it settled on as a highlighted marker with its name."""
+        """While a loaded run is shown: the searched filter's estimate -> truth as a line;
+        for a twin failure the wrong twin it settled on as a highlighted marker with its
+        name, for a run lost elsewhere the estimate labelled so."""
         scene = self.ctx.scene
-        failure, job = self.loaded, self.job
-        trajectory = self.ctx.session.trajectory
-        shown = (
-            failure is not None
-            and job is not None
-            and trajectory is not None
-            and trajectory.filter_seed == failure.filter_seed
-            and trajectory.seed == failure.batch_seed
-        )
-        estimate = next((f for f in frame.filters if job and f.slot == job.slot.kind), None)
-        if not shown or estimate is None:
+        run, estimate = self._shown_run(frame)
+        if run is None or estimate is None or not np.isfinite(estimate[:2]).all():
             scene.remove_by_name(self.node("overlay"))
             return
-        assert failure is not None
-        symmetry = next(s for s in world_symmetries(frame.world) if s.name == failure.twin)
-        twin = symmetry.apply(torch.as_tensor(frame.true_pose, dtype=torch.float32)).numpy()
         z = WALL_HEIGHT + 0.2
         scene.add_line_segments(
             self.node("overlay/error"),
-            np.array([[[*estimate.estimate[:2], z], [*frame.true_pose[:2], z]]]),
+            np.array([[[*estimate[:2], z], [*frame.true_pose[:2], z]]]),
             FAILURE_COLOR,
             thickness=0.08,
         )
+        if isinstance(run, Failure):
+            scene.remove_by_name(self.node("overlay/lost"))
+            self._draw_twin(frame, run, z)
+        else:
+            scene.remove_by_name(self.node("overlay/twin"))
+            scene.add_label(
+                self.node("overlay/lost"),
+                "lost elsewhere",
+                position=(float(estimate[0]), float(estimate[1]), z),
+                anchor="bottom-center",
+            )
+
+    def _shown_run(self, frame: Frame) -> tuple[Failure | LostRun | None, np.ndarray | None]:
+        """The loaded run if the viewer still shows its trajectory, and the searched filter's
+        estimate (x, y, heading) at the frame (None when that filter is off)."""
+        run, job = self.loaded, self.job
+        trajectory = self.ctx.session.trajectory
+        if (
+            run is None
+            or job is None
+            or trajectory is None
+            or trajectory.filter_seed != run.filter_seed
+            or trajectory.seed != run.batch_seed
+        ):
+            return None, None
+        estimate = next((f.estimate for f in frame.filters if f.slot == job.slot.kind), None)
+        return run, None if estimate is None else np.asarray(estimate, dtype=np.float64)
+
+    def _draw_twin(self, frame: Frame, failure: Failure, z: float) -> None:
+        """The wrong twin of the shown true pose (the failure's symmetry), highlighted."""
+        scene = self.ctx.scene
+        symmetry = next(s for s in world_symmetries(frame.world) if s.name == failure.twin)
+        twin = symmetry.apply(torch.as_tensor(frame.true_pose, dtype=torch.float32)).numpy()
         scene.add_icosphere(
             self.node("overlay/twin"),
             radius=0.35,
@@ -289,42 +346,50 @@ class FailuresPanel(Panel):
         self.cancel.disabled = True
         self.status.content = f"Cancelling {html.escape(self.job.label)} ..."
 
-    def load(self, failure: Failure) -> None:
-        """Show one failure: its trajectory regenerated, every filter replayed on it (with the
-        failure's filter seed), at the step where the searched filter committed to the twin."""
+    def load(self, run: Failure | LostRun) -> None:
+        """Show one listed run (a twin failure or a lost one): its trajectory regenerated,
+        every filter replayed on it with the run's filter seed, at :func:`shown_step`."""
         job = self.job
         session = self.ctx.session
         if job is None or job.result is None or session.world is None:
-            raise MepfrnnError("this failure belongs to an old search: run the search again")
+            raise MepfrnnError("this run belongs to an old search: run the search again")
         search = job.result
         world = session.world
         if world.fingerprint() != search.world_fingerprint:
-            raise MepfrnnError(
-                f"this failure was found in world '{search.world}', not '{world.name}'"
-            )
+            raise MepfrnnError(f"this run was found in world '{search.world}', not '{world.name}'")
+        self._restore_slot(job)
+        sims = failure_trajectory(world, search, run)
+        trajectory = Trajectory.from_batch(sims, seed=run.batch_seed, filter_seed=run.filter_seed)
+        self.ctx.player.pause()
+        self.loaded = run
+        session.show_trajectory(trajectory, time=shown_step(run))
+        self.ctx.resync()
+        if isinstance(run, Failure):
+            title = "Failure loaded"
+            what = f"on the {run.twin} twin from step {run.commit_step + 1}"
+        else:
+            title = "Lost run loaded"
+            what = f"lost elsewhere, {_error_text(run.final_error)} at the end"
+            if run.lost_step > 0:
+                what += f", error large from step {run.lost_step + 1}"
+        self.ctx.notify(
+            title,
+            f"{job.label}, trajectory #{run.index}: {what} (step {shown_step(run)} shown).",
+            error=False,
+        )
+
+    def _restore_slot(self, job: SearchJob) -> None:
+        """Set the searched filter's slot back to the searched configuration if it was
+        changed or switched off, so the replay is the run that was found."""
+        session = self.ctx.session
         slot = session.slots.get(job.slot.kind)
         if slot is None or not slot.enabled or slot.spec != job.spec:
-            # Back to the searched configuration, so the replay is the run that failed.
             session.configure(
                 job.slot.kind,
                 enabled=True,
                 particles=job.slot.particles if job.slot.classical else None,
                 checkpoint=job.slot.checkpoint if not job.slot.classical else "",
             )
-        sims = failure_trajectory(world, search, failure)
-        trajectory = Trajectory.from_batch(
-            sims, seed=failure.batch_seed, filter_seed=failure.filter_seed
-        )
-        self.ctx.player.pause()
-        self.loaded = failure
-        session.show_trajectory(trajectory, time=failure.commit_step + 1)
-        self.ctx.resync()
-        self.ctx.notify(
-            "Failure loaded",
-            f"{job.label}, trajectory #{failure.index}: on the {failure.twin} twin from step "
-            f"{failure.commit_step + 1} (shown now).",
-            error=False,
-        )
 
     # --- the background search --------------------------------------------------------------
 
@@ -344,7 +409,12 @@ class FailuresPanel(Panel):
         try:
             filt = build_filter(job.spec, job.world, job.sim, device=self.ctx.session.device)
             result = find_failures(
-                filt, job.n, seed=job.seed, progress=progress, chunk_size=CHUNK_SIZE
+                filt,
+                job.n,
+                seed=job.seed,
+                max_lost=MAX_LISTED,
+                progress=progress,
+                chunk_size=CHUNK_SIZE,
             )
             state = SearchState.DONE
         except SearchCancelled:
@@ -367,10 +437,11 @@ class FailuresPanel(Panel):
             self.progress.value = 100.0
             assert job.result is not None
             self._show_results(job, job.result)
-            found = len(job.result.failures)
+            found, lost = len(job.result.failures), len(job.result.lost)
             self.ctx.notify(
                 "Failure search finished",
-                f"{job.label}: {found} of {job.n} trajectories ended on a wrong twin.",
+                f"{job.label}: {found} of {job.n} trajectories ended on a wrong twin, "
+                f"{lost} lost elsewhere.",
                 error=False,
             )
         elif state is SearchState.FAILED:
@@ -397,19 +468,16 @@ class FailuresPanel(Panel):
         assert search is not None
         return (
             f"{head}<br/>done in {job.elapsed:.1f} s: {search.num_wrong} wrong at the end, "
-            f"**{len(search.failures)}** on a wrong twin, {len(search.lost)} lost elsewhere"
-            + (
-                f", {_count(search.num_unreproduced, 'twin ending')} not reproduced alone "
-                "(the batch run ended on a twin, a replay of that trajectory alone did not: "
-                "the filter's random draws differ between a batch and a single run, so such "
-                "endings are chance, not a weakness to study, and are not listed)"
-                if search.num_unreproduced
-                else ""
-            )
+            f"**{len(search.failures)}** on a wrong twin, **{len(search.lost)}** lost elsewhere "
+            f"(far from every twin){_unreproduced_text(search)}"
         )
 
     def _show_results(self, job: SearchJob, search: FailureSearch) -> None:
         self._clear_results()
+        self._show_failures(job, search)
+        self._show_lost(search)
+
+    def _show_failures(self, job: SearchJob, search: FailureSearch) -> None:
         failures = search.failures
         if not failures:
             self.summary.content = "No trajectory ended on a wrong twin."
@@ -419,27 +487,88 @@ class FailuresPanel(Panel):
             f"{_count(len(failures), 'failure')} of {html.escape(job.label)} (trajectory, "
             f"twin, final error, commit step); click one to load it at its commit step.{listed}"
         )
-        gui = self.ctx.gui
         with self.results:
             for failure in failures[:MAX_LISTED]:
-                button = gui.add_button(
-                    failure_label(failure),
-                    icon=viser.Icon.ARROW_RIGHT,
-                    hint=(
-                        f"trajectory {failure.index} of batch seed {failure.batch_seed}: "
-                        f"on the {failure.twin_kind} twin '{failure.twin}' from step "
-                        f"{failure.commit_step + 1}, final error {failure.final_error:.2f}, "
-                        f"filter seed {failure.filter_seed}"
-                    ),
+                hint = (
+                    f"trajectory {failure.index} of batch seed {failure.batch_seed}: "
+                    f"on the {failure.twin_kind} twin '{failure.twin}' from step "
+                    f"{failure.commit_step + 1}, final error {failure.final_error:.2f}, "
+                    f"filter seed {failure.filter_seed}"
                 )
-                button.on_click(lambda _, f=failure: self._callback(lambda: self.load(f)))
+                button = self._button(failure_label(failure), hint, failure)
                 self.buttons.append((button, failure))
 
+    def _show_lost(self, search: FailureSearch) -> None:
+        self.lost_summary.content = _lost_text(search)
+        threshold = search.criteria.error_threshold
+        with self.lost_folder:
+            for run in search.lost_runs[:MAX_LISTED]:
+                hint = (
+                    f"trajectory {run.index} of batch seed {run.batch_seed}: error above "
+                    f"{threshold:g} from step {run.lost_step + 1} to the end, "
+                    f"{_error_text(run.final_error)} at the end, near no twin; filter seed "
+                    f"{run.filter_seed}; opens at step {shown_step(run)}"
+                )
+                button = self._button(lost_label(run), hint, run)
+                self.lost_buttons.append((button, run))
+
+    def _button(self, label: str, hint: str, run: Failure | LostRun) -> viser.GuiButtonHandle:
+        """One listed run's button (in the current folder): a click loads it."""
+        button = self.ctx.gui.add_button(label, icon=viser.Icon.ARROW_RIGHT, hint=hint)
+        button.on_click(lambda _: self._callback(lambda: self.load(run)))
+        return button
+
     def _clear_results(self) -> None:
-        for button, _ in self.buttons:
+        for button, _ in [*self.buttons, *self.lost_buttons]:
             button.remove()
-        self.buttons = []
+        self.buttons, self.lost_buttons = [], []
         self.summary.content = ""
+        self.lost_summary.content = ""
+
+
+def _unreproduced_text(search: FailureSearch) -> str:
+    """The status line's "not reproduced alone" part, explained in plain words (empty when
+    every replayed run reproduced)."""
+    parts = []
+    if search.num_unreproduced:
+        parts.append(_count(search.num_unreproduced, "twin ending"))
+    if search.num_lost_unreproduced:
+        parts.append(
+            f"{search.num_lost_unreproduced} of the {search.num_lost_tried} lost runs replayed"
+        )
+    if not parts:
+        return ""
+    return (
+        f".<br/>Not reproduced alone: {' and '.join(parts)}. The batch pass saw such a run "
+        "end wrong, but a rerun of that trajectory alone did not: the filter draws different "
+        "random numbers in a batch than in a single run, so that ending was chance, and it "
+        "is not listed (a listed run fails the same way every time it is loaded)."
+    )
+
+
+def _lost_text(search: FailureSearch) -> str:
+    """What the "Lost elsewhere" list holds."""
+    lost = len(search.lost)
+    if not lost:
+        return "No run was lost elsewhere."
+    what = (
+        f"{_count(lost, 'run')} ended more than {search.criteria.error_threshold:g} units from "
+        "the truth and near no twin: the filter lost the robot rather than mistaking it for a "
+        "twin."
+    )
+    tried = search.num_lost_tried
+    scope = "all" if tried == lost else f"the first {tried}"
+    listed = len(search.lost_runs)
+    if search.verified:
+        replayed = f" Replayed alone: {scope}; {listed} stayed lost"
+    else:
+        replayed = f" Listed as the batch pass saw them: {scope}"
+    if not listed:
+        return f"{what}{replayed}, so none is listed."
+    return (
+        f"{what}{replayed} (trajectory, final error, the step from which the error stayed "
+        "large); click one to replay it there."
+    )
 
 
 def _count(n: int, noun: str) -> str:

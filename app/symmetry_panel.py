@@ -4,7 +4,9 @@
   (:func:`mepfrnn.symmetry.twin_poses`) as translucent oriented arrows in one batched node,
   exact twins darker, local (tiled-world) twins fainter and bluish.
 * **Colour by mode**: a filter's particles recoloured by their mode
-  (:func:`mepfrnn.modes.find_modes`, heaviest mode first) with a mass label at each mode.
+  (:func:`mepfrnn.modes.find_modes`, heaviest mode first) in a palette no filter uses, with a
+  mass label at each mode; modes of several filters at the same place share one label
+  (:func:`mode_labels`), so the labels do not pile up.
 * **Ambiguity**: per particle filter, the mass outside its heaviest mode, the entropy over modes
   and the number of modes now, and one of them against time for every enabled particle filter.
   The curves come from the recorded history in one vectorised call per batch of new steps and
@@ -16,6 +18,7 @@ All the maths is in the library; this module only calls it and draws the result.
 from __future__ import annotations
 
 import html
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -36,15 +39,20 @@ from mepfrnn.modes import DEFAULT_MAX_MODES, Modes, find_modes, mode_ambiguity, 
 from mepfrnn.symmetry import Symmetry, twin_poses, world_symmetries
 from mepfrnn.world import World
 
-#: Mode colours by mass rank (heaviest first); modes past the palette are grey.
+#: Mode colours by mass rank (heaviest first); modes past the palette are grey. Hues no filter
+#: colour (mepfrnn.kinds.COLORS: orange, purple, steel blue, pink, cyan, green, red, brown)
+#: uses, from a greedy max-min search in CIELAB, lightness 28..75 (visible on the light
+#: floor), and apart from the scene's beacon yellow, truth black and wall slate: each is at
+#: least 30 CIELAB units (Delta E 1976) from every filter colour and from the others. The
+#: earlier tab10 palette put mode 2 within 5 units of mePFRNN's blue and mode 1 within 14 of
+#: HeavyGRU's red (tests/test_app_debug.py checks the distances against kinds.COLORS).
 MODE_PALETTE: tuple[Color, ...] = (
-    (214, 39, 40),
-    (31, 119, 180),
-    (44, 160, 44),
-    (227, 119, 194),
-    (23, 190, 207),
-    (188, 189, 34),
-    (140, 86, 75),
+    (255, 0, 255),  # magenta
+    (120, 200, 0),  # lime
+    (30, 40, 210),  # ultramarine
+    (128, 128, 0),  # olive
+    (0, 85, 51),  # forest green
+    (204, 170, 238),  # lavender
 )
 TAIL_COLOR: Color = (160, 160, 160)
 #: Ghost colour and opacity by symmetry kind: local twins are fainter.
@@ -56,6 +64,9 @@ ALL_FILTERS = "all particle filters"
 NO_PARTICLE_FILTER = "(no particle filter on)"
 #: Labels are drawn for at most this many modes per filter, down to this mass.
 MAX_LABELS, MIN_LABEL_MASS = 4, 0.05
+#: Modes closer than this share of the world's longer side share one label: about the width
+#: of a one-line label ("PF (200) 1: 62%") when the whole world is in view.
+LABEL_MERGE_SHARE = 1 / 12
 #: The figures the plot can show: label -> (curve attribute, fixed y range or None).
 FIGURES: dict[str, tuple[str, tuple[float, float] | None]] = {
     "mass outside the heaviest mode": ("outside", (0.0, 1.0)),
@@ -68,6 +79,65 @@ def mode_colors(assignment: np.ndarray) -> np.ndarray:
     """Colours (K, 3) for particles from their mode ranks (K,)."""
     table = np.array([*MODE_PALETTE, TAIL_COLOR], dtype=np.uint8)
     return table[np.minimum(assignment, len(MODE_PALETTE))]
+
+
+@dataclass(frozen=True)
+class ModeLabel:
+    """One mode label of the scene: one line per mode (of any filter) it stands for, drawn at
+    (x, y), the heaviest of those modes."""
+
+    text: str
+    x: float
+    y: float
+
+
+@dataclass(frozen=True)
+class _LabelledMode:
+    mass: float
+    order: int  # the filter's place in the frame
+    rank: int  # the mode's rank in its filter, 0 = heaviest
+    name: str
+    x: float
+    y: float
+
+    @property
+    def line(self) -> str:
+        return f"{self.name} {self.rank + 1}: {self.mass:.0%}"
+
+
+def label_radius(world: World) -> float:
+    """Modes closer than this (world units) share one label."""
+    return LABEL_MERGE_SHARE * max(world.width, world.height)
+
+
+def mode_labels(clouds: list[tuple[str, Modes]], radius: float) -> list[ModeLabel]:
+    """The mode labels of several filters' clouds (name, modes), so that co-located ones do
+    not overlap: every labelled mode (at most MAX_LABELS per filter, down to MIN_LABEL_MASS),
+    heaviest first, joins the first label whose anchor lies within ``radius`` or starts its
+    own. A label lists its modes in filter order, then by rank, one line each."""
+    modes = [
+        _LabelledMode(mode.mass, order, rank, name, mode.x, mode.y)
+        for order, (name, found) in enumerate(clouds)
+        for rank, mode in enumerate(found.summary()[:MAX_LABELS])
+        if mode.mass >= MIN_LABEL_MASS
+    ]
+    groups: list[list[_LabelledMode]] = []
+    for mode in sorted(modes, key=lambda m: (-m.mass, m.order, m.rank)):
+        home = next(
+            (g for g in groups if math.hypot(g[0].x - mode.x, g[0].y - mode.y) <= radius), None
+        )
+        if home is None:
+            groups.append([mode])
+        else:
+            home.append(mode)
+    return [
+        ModeLabel(
+            "\n".join(m.line for m in sorted(group, key=lambda m: (m.order, m.rank))),
+            group[0].x,
+            group[0].y,
+        )
+        for group in groups
+    ]
 
 
 @dataclass
@@ -356,37 +426,35 @@ class SymmetryPanel(Panel):
             scene.recolor_cloud(kind, None)
         self._recolored = set()
         self.modes_now = {}
-        wanted: dict[str, tuple[str, tuple[float, float, float]]] = {}
-        z = WALL_HEIGHT + 0.25
         for f in coloured:
             assert f.particles is not None and f.weights is not None
             modes = find_modes(torch.from_numpy(f.particles), torch.from_numpy(f.weights))
             self.modes_now[f.slot] = modes
             if scene.recolor_cloud(f.slot, mode_colors(modes.assignment.numpy())):
                 self._recolored.add(f.slot)
-            for rank, mode in enumerate(modes.summary()[:MAX_LABELS]):
-                if mode.mass >= MIN_LABEL_MASS:
-                    text = f"{f.name} {rank + 1}: {mode.mass:.0%}"
-                    wanted[f"{f.slot}/{rank}"] = (text, (mode.x, mode.y, z))
-        gone = [k for k in self._labels if k not in wanted]
-        for key in gone:
+        clouds = [(f.name, self.modes_now[f.slot]) for f in coloured]
+        self._draw_labels(mode_labels(clouds, label_radius(frame.world)))
+
+    def _draw_labels(self, labels: list[ModeLabel]) -> None:
+        """The mode labels as scene labels modes/0, modes/1, ... (updated in place)."""
+        z = WALL_HEIGHT + 0.25
+        wanted = {str(i): label for i, label in enumerate(labels)}
+        for key in [k for k in self._labels if k not in wanted]:
             self._labels.pop(key).remove()
-        labelled = {k.split("/")[0] for k in wanted}
-        for slot in {k.split("/")[0] for k in gone} - labelled:  # its (implicit) parent too
-            self.ctx.scene.remove_by_name(self.node(f"modes/{slot}"))
-        for key, (text, position) in wanted.items():
-            label = self._labels.get(key)
-            if label is None:
+        for key, label in wanted.items():
+            position = (label.x, label.y, z)
+            handle = self._labels.get(key)
+            if handle is None:
                 self._labels[key] = self.ctx.scene.add_label(
                     self.node(f"modes/{key}"),
-                    text,
+                    label.text,
                     position=position,
                     anchor="bottom-center",
                     font_screen_scale=0.8,
                 )
             else:
-                label.text = text
-                label.position = position
+                handle.text = label.text
+                handle.position = position
 
     # --- ambiguity --------------------------------------------------------------------------
 

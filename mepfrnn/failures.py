@@ -11,7 +11,9 @@ Procedure (:func:`find_failures`):
    (:func:`mepfrnn.symmetry.twin_poses`) of the final true pose -- the nearest such twin names
    the symmetry -- and the estimate stayed within ``twin_radius`` of that symmetry's image of
    the true pose for at least the last ``min_hold`` steps (a lost estimate that merely passes a
-   twin at the end is not a failure on it). Other runs with a large final error are *lost*.
+   twin at the end is not a failure on it). Other runs with a large final error are *lost*
+   (elsewhere); their *lost step* is the first step from which the xy error stays above
+   ``error_threshold`` up to the end (0: it never came within it).
 3. The *commit step* is the first step from which the estimate stays within ``twin_radius`` of
    the same symmetry's image of the true pose up to the end (the image must be in free space at
    each of those steps).
@@ -21,6 +23,9 @@ Procedure (:func:`find_failures`):
    randomness depends on the batch. Only candidates that also fail on a twin alone are listed,
    with the replay's figures (final error, twin, commit step); the others are counted as
    unreproduced. This loop is over the candidates only, never over the whole batch.
+5. Up to ``max_lost`` lost runs (lowest indices first) are replayed alone the same way and
+   listed as :class:`LostRun` when they are lost elsewhere alone too (without ``verify``: as
+   the batch pass saw them), so a viewer can replay them like a twin failure.
 """
 
 from __future__ import annotations
@@ -78,21 +83,39 @@ def criteria(**values: float) -> Criteria:
         raise MepfrnnError(describe_validation_error(error, "failure criteria")) from None
 
 
-class Failure(BaseModel):
-    """One run that ended on a wrong twin: everything needed to reload and replay it."""
+class FoundRun(BaseModel):
+    """What any listed run needs to be reloaded and replayed: its row in the batch, seeds."""
 
     index: int = Field(ge=0, description="row of the trajectory in the simulated batch")
     batch_seed: int = Field(description="seed of simulate(world, batch_size, sim, seed=...)")
     batch_size: int = Field(gt=0)
     filter_seed: int = Field(description="seed of the filter's replay at batch size 1")
+    steps: int = Field(gt=0)
+    verified: bool = Field(description="the figures come from a replay at batch size 1")
+
+
+class Failure(FoundRun):
+    """One run that ended on a wrong twin: everything needed to reload and replay it."""
+
     final_error: float = Field(description="final xy error of the estimate")
     twin: str = Field(description="name of the symmetry whose twin the filter ended on")
     twin_kind: SymmetryKind
     twin_distance: float = Field(description="final xy distance of the estimate to that twin")
     twin_gap: float = Field(description="largest noise-free measurement gap truth vs twin, end")
     commit_step: int = Field(ge=0, description="first step from which it stays on the twin")
-    steps: int = Field(gt=0)
-    verified: bool = Field(description="the figures come from a replay at batch size 1")
+
+
+class LostRun(FoundRun):
+    """One run *lost elsewhere*: a large final error, near no twin of the true pose."""
+
+    final_error: float | None = Field(
+        description="final xy error of the estimate; None where not finite (diverged)"
+    )
+    lost_step: int = Field(
+        ge=0,
+        description="first step from which the xy error stays above the threshold (0: never "
+        "within it)",
+    )
 
 
 class FailureSearch(BaseModel):
@@ -114,6 +137,13 @@ class FailureSearch(BaseModel):
     num_twin: int = Field(description="runs that ended on a wrong twin (batch pass)")
     lost: list[int] = Field(description="indices with a large final error near no twin")
     num_unreproduced: int = Field(0, description="batch-pass twin failures not reproduced alone")
+    lost_runs: list[LostRun] = Field(
+        default_factory=list,
+        description="the tried lost runs that were lost elsewhere alone too (verify) or in the "
+        "batch pass (no verify), lowest index first",
+    )
+    num_lost_tried: int = Field(0, description="lost runs replayed alone (at most max_lost)")
+    num_lost_unreproduced: int = Field(0, description="tried lost runs not lost alone")
 
     @property
     def failure_rate(self) -> float:
@@ -132,6 +162,7 @@ class Classification:
     twin_distance: torch.Tensor
     twin_gap: torch.Tensor
     commit_step: torch.Tensor  # long, -1 where not failed
+    lost_step: torch.Tensor  # long, -1 where not lost elsewhere (wrong and not failed)
 
 
 def classify(
@@ -159,8 +190,11 @@ def classify(
     wrong = ~(error <= rule.error_threshold)  # a NaN estimate is wrong too
     none = torch.full((batch,), -1, dtype=torch.long)
     inf = torch.full((batch,), float("inf"))
+    far = _final_run(~(_xy_error(estimates, truth) <= rule.error_threshold))
     if not others:
-        return Classification(error, torch.zeros_like(wrong), wrong, none, inf, inf, none)
+        lost_step = torch.where(wrong, steps - far, none)
+        nothing = torch.zeros_like(wrong)
+        return Classification(error, nothing, wrong, none, inf, inf, none, lost_step)
 
     twins = twin_poses(world, final_true, others, num_beacons=num_beacons)
     dist = torch.linalg.vector_norm(twins.poses[..., :2] - final_est[:, None, :2], dim=-1)
@@ -174,7 +208,7 @@ def classify(
     image_xy = image_xy + ts[twin_index][:, None]
     free = world.tensors().is_free(image_xy)
     on_twin = torch.linalg.vector_norm(estimates[..., :2] - image_xy, dim=-1) < rule.twin_radius
-    held = (free & on_twin).flip(1).long().cumprod(1).sum(1)  # final run of steps on the twin
+    held = _final_run(free & on_twin)  # the final run of steps on the twin
     failed = wrong & (twin_distance < rule.twin_radius) & (held >= min(rule.min_hold, steps))
     twin_index = torch.where(failed, twin_index, none)
     commit = torch.where(failed, steps - held, none)
@@ -186,7 +220,18 @@ def classify(
         twin_distance=torch.where(failed, twin_distance, inf),
         twin_gap=torch.where(failed, gap, inf),
         commit_step=commit,
+        lost_step=torch.where(wrong & ~failed, steps - far, none),
     )
+
+
+def _xy_error(estimates: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """Per-step xy error (B, T) of estimates against true poses, both (B, T, 3)."""
+    return torch.linalg.vector_norm(estimates[..., :2] - truth[..., :2], dim=-1)
+
+
+def _final_run(flags: torch.Tensor) -> torch.Tensor:
+    """Length (B,) of the final run of True in each row of ``flags`` (B, T)."""
+    return flags.flip(1).long().cumprod(1).sum(1)
 
 
 def _run_filter(filt: Filter, trajectories: Trajectories, seed: int) -> torch.Tensor:
@@ -217,24 +262,34 @@ def find_failures(
     sim: SimConfig | None = None,
     rule: Criteria | None = None,
     verify: bool = True,
+    max_lost: int = 0,
     chunk_size: int = 64,
     progress: ProgressCallback | None = None,
 ) -> FailureSearch:
     """Search ``n`` simulated trajectories for runs of ``filt`` ending on a wrong twin.
 
-    ``sim`` defaults to the filter's own SimConfig. ``progress(done, total)`` is called after
-    each chunk of the batch pass and each replay (total = n, or 2n with ``verify``); an
-    exception raised from it aborts the search (the app's cancel)."""
+    ``sim`` defaults to the filter's own SimConfig. Up to ``max_lost`` runs lost elsewhere
+    (lowest indices first) are also replayed and listed (``lost_runs``). ``progress(done,
+    total)`` is called after each chunk of the batch pass and each replay (total = n, or 2n
+    with ``verify``); an exception raised from it aborts the search (the app's cancel)."""
     rule = rule or Criteria()
     if n <= 0:
         raise MepfrnnError(f"number of trajectories must be positive, got {n}")
     if chunk_size <= 0:
         raise MepfrnnError(f"chunk size must be positive, got {chunk_size}")
+    if max_lost < 0:
+        raise MepfrnnError(f"max_lost must be zero or positive, got {max_lost}")
     world, sim = filt.world, sim or filt.sim
     symmetries = world_symmetries(world)
     others = [s for s in symmetries if not s.is_identity]
     total = 2 * n if verify else n
     trajectories = simulate(world, n, sim, seed=seed)
+
+    def judge(estimates: torch.Tensor, rows: list[int] | None = None) -> Classification:
+        truth = trajectories.states if rows is None else trajectories.states[torch.tensor(rows)]
+        return classify(
+            world, estimates, truth, rule, num_beacons=sim.num_beacons, symmetries=symmetries
+        )
 
     estimates = []
     for start in range(0, n, chunk_size):
@@ -242,56 +297,39 @@ def find_failures(
         estimates.append(_run_filter(filt, part, _filter_seed(seed, start)))
         if progress is not None:
             progress(min(start + chunk_size, n), total)
-    batch = classify(
-        world,
-        torch.cat(estimates),
-        trajectories.states,
-        rule,
-        num_beacons=sim.num_beacons,
-        symmetries=symmetries,
-    )
+    batch = judge(torch.cat(estimates))
     candidates = batch.failed.nonzero().squeeze(1).tolist()
+    lost = (batch.wrong & ~batch.failed).nonzero().squeeze(1).tolist()
+    tried = lost[:max_lost]
 
-    verdict, rows = batch, candidates
-    if verify and candidates:
+    rows = candidates + tried
+    verdict, at = batch, rows  # the classification of each row and where it is in it
+    if verify and rows:
         replays = []
-        for j, i in enumerate(candidates):
+        for j, i in enumerate(rows):
             one = trajectories.subset(slice(i, i + 1))
             replays.append(_run_filter(filt, one, _filter_seed(seed, i)))
             if progress is not None:
-                progress(n + (n * (j + 1)) // len(candidates), total)
-        verdict = classify(
-            world,
-            torch.cat(replays),
-            trajectories.states[torch.tensor(candidates)],
-            rule,
-            num_beacons=sim.num_beacons,
-            symmetries=symmetries,
-        )
-        rows = list(range(len(candidates)))
-    failures = []
-    for i, r in zip(candidates, rows, strict=True):
-        if not bool(verdict.failed[r]):
-            continue
-        failures.append(
-            Failure(
-                index=i,
-                batch_seed=seed,
-                batch_size=n,
-                filter_seed=_filter_seed(seed, i),
-                final_error=float(verdict.final_error[r]),
-                twin=others[int(verdict.twin_index[r])].name,
-                twin_kind=others[int(verdict.twin_index[r])].kind,
-                twin_distance=float(verdict.twin_distance[r]),
-                twin_gap=float(verdict.twin_gap[r]),
-                commit_step=int(verdict.commit_step[r]),
-                steps=sim.steps,
-                verified=verify,
-            )
-        )
+                progress(n + (n * (j + 1)) // len(rows), total)
+        verdict, at = judge(torch.cat(replays), rows), list(range(len(rows)))
+    common: dict[str, int | bool] = {
+        "batch_seed": seed,
+        "batch_size": n,
+        "steps": sim.steps,
+        "verified": verify,
+    }
+    failures = [
+        _failure(i, r, verdict, others, common)
+        for i, r in zip(candidates, at[: len(candidates)], strict=True)
+        if bool(verdict.failed[r])
+    ]
+    lost_runs = [
+        _lost_run(i, r, verdict, common)
+        for i, r in zip(tried, at[len(candidates) :], strict=True)
+        if bool(verdict.wrong[r] & ~verdict.failed[r])
+    ]
     if progress is not None:
         progress(total, total)
-    lost = (batch.wrong & ~batch.failed).nonzero().squeeze(1).tolist()
     return FailureSearch(
         world=world.name,
         world_fingerprint=world.fingerprint(),
@@ -302,19 +340,62 @@ def find_failures(
         criteria=rule,
         verified=verify,
         failures=failures,
-        final_errors=[e if math.isfinite(e) else None for e in batch.final_error.tolist()],
+        final_errors=[_finite(e) for e in batch.final_error.tolist()],
         num_wrong=int(batch.wrong.sum()),
         num_twin=len(candidates),
         lost=lost,
         num_unreproduced=len(candidates) - len(failures),
+        lost_runs=lost_runs,
+        num_lost_tried=len(tried),
+        num_lost_unreproduced=len(tried) - len(lost_runs),
+    )
+
+
+def _finite(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+def _failure(
+    index: int,
+    row: int,
+    verdict: Classification,
+    others: list[Symmetry],
+    common: dict[str, int | bool],
+) -> Failure:
+    """Trajectory ``index``'s twin failure from row ``row`` of its classification."""
+    symmetry = others[int(verdict.twin_index[row])]
+    return Failure(
+        index=index,
+        filter_seed=_filter_seed(common["batch_seed"], index),
+        final_error=float(verdict.final_error[row]),
+        twin=symmetry.name,
+        twin_kind=symmetry.kind,
+        twin_distance=float(verdict.twin_distance[row]),
+        twin_gap=float(verdict.twin_gap[row]),
+        commit_step=int(verdict.commit_step[row]),
+        **common,
+    )
+
+
+def _lost_run(
+    index: int, row: int, verdict: Classification, common: dict[str, int | bool]
+) -> LostRun:
+    """Trajectory ``index``'s lost run from row ``row`` of its classification."""
+    return LostRun(
+        index=index,
+        filter_seed=_filter_seed(common["batch_seed"], index),
+        final_error=_finite(float(verdict.final_error[row])),
+        lost_step=int(verdict.lost_step[row]),
+        **common,
     )
 
 
 # --- loading a failure into a viewer ---------------------------------------------------------
 
 
-def failure_trajectory(world: World, search: FailureSearch, failure: Failure) -> Trajectories:
-    """The failure's trajectory (a batch of one), regenerated exactly from its batch seed."""
+def failure_trajectory(world: World, search: FailureSearch, failure: FoundRun) -> Trajectories:
+    """The trajectory of a listed run (a :class:`Failure` or a :class:`LostRun`; a batch of
+    one), regenerated exactly from its batch seed."""
     if world.fingerprint() != search.world_fingerprint:
         raise MepfrnnError(
             f"world '{world.name}' is not the world '{search.world}' the search ran in"
@@ -328,10 +409,10 @@ def failure_trajectory(world: World, search: FailureSearch, failure: Failure) ->
 
 
 def replay_failure(
-    filt: Filter, search: FailureSearch, failure: Failure, keep_particles: bool = True
+    filt: Filter, search: FailureSearch, failure: FoundRun, keep_particles: bool = True
 ) -> tuple[Trajectories, FilterOutput]:
-    """The failure's trajectory and the filter's replay of it (batch of one, its filter seed);
-    for a verified failure this is the run that was classified."""
+    """A listed run's trajectory and the filter's replay of it (batch of one, its filter
+    seed); for a verified run this is the run that was classified."""
     trajectory = failure_trajectory(filt.world, search, failure)
     output = filt.run(
         trajectory.motions.to(filt.device),
@@ -363,7 +444,9 @@ def load_search(path: Path) -> FailureSearch:
 
 
 __all__ = [
+    "FoundRun",
     "Failure",
+    "LostRun",
     "FailureSearch",
     "Classification",
     "Criteria",

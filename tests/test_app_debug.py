@@ -11,18 +11,27 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 import torch
+from constructed_filters import SHIFT, SHIFT_AFTER, registered
 from lab_client import wait_for
 from test_app import Browser, last_notice, names, node, open_tab
 
-from mepfrnn.filters import registry
-from mepfrnn.filters.base import Filter
 from mepfrnn.lab.controls import FORWARD
-from mepfrnn.lab.failures_panel import FailuresPanel, SearchState
+from mepfrnn.lab.failures_panel import (
+    FailuresPanel,
+    SearchState,
+    shown_step,
+)
 from mepfrnn.lab.server import Lab, LabConfig
-from mepfrnn.lab.symmetry_panel import GHOST_STYLE, SymmetryPanel, mode_colors
-from mepfrnn.modes import ambiguity, find_modes
+from mepfrnn.lab.symmetry_panel import (
+    GHOST_STYLE,
+    MODE_PALETTE,
+    SymmetryPanel,
+    label_radius,
+    mode_colors,
+    mode_labels,
+)
+from mepfrnn.modes import Modes, ambiguity, find_modes
 from mepfrnn.simulate import simulate
-from mepfrnn.specs import build_filter
 from mepfrnn.world import WORLDS_DIR
 
 TWINS = "/ext/symmetrypanel/twins"
@@ -155,9 +164,9 @@ def test_colour_by_mode_recolours_the_clouds_and_labels_the_masses(browser: Brow
     assert int(modes.num_modes) >= 2  # an early cloud is spread over the world
     np.testing.assert_array_equal(colours, mode_colors(modes.assignment.numpy()))
     assert len(np.unique(colours, axis=0)) >= 2
-    label = node(tab, "/ext/symmetrypanel/modes/pf/0")
-    assert label.text == f"PF (200) 1: {modes.summary()[0].mass:.0%}"
-    assert "/ext/symmetrypanel/modes/mkf/0" in names(tab)  # "all particle filters"
+    lines = mode_label_lines(tab)
+    assert f"PF (200) 1: {modes.summary()[0].mass:.0%}" in lines
+    assert any(line.startswith("MKF (50) 1: ") for line in lines)  # "all particle filters"
     # Stepping recolours with the new modes.
     tab.controls.time.value = 40
     pf = next(f for f in tab.session.frame().filters if f.slot == "pf")
@@ -165,15 +174,90 @@ def test_colour_by_mode_recolours_the_clouds_and_labels_the_masses(browser: Brow
     np.testing.assert_array_equal(
         node(tab, "/filters/pf/cloud").batched_colors, mode_colors(modes.assignment.numpy())
     )
+    # Both clouds have converged on the truth: their heaviest modes share one label, and no
+    # two labels are drawn within the merge radius of each other.
+    mkf = next(f for f in tab.session.frame().filters if f.slot == "mkf")
+    mkf_modes = find_modes(torch.from_numpy(mkf.particles), torch.from_numpy(mkf.weights))
+    top_pf, top_mkf = modes.summary()[0], mkf_modes.summary()[0]
+    radius = label_radius(tab.session.world)
+    assert math.hypot(top_pf.x - top_mkf.x, top_pf.y - top_mkf.y) < radius
+    labels = [node(tab, n) for n in names(tab) if n.startswith("/ext/symmetrypanel/modes/")]
+    merged = [label.text.split("\n") for label in labels if "PF (200) 1: " in label.text]
+    assert len(merged) == 1 and any(line.startswith("MKF (50) 1: ") for line in merged[0])
+    anchors = np.array([label.position[:2] for label in labels])
+    gaps = np.linalg.norm(anchors[:, None] - anchors[None], axis=-1)
+    gaps = gaps[np.triu_indices(len(labels), 1)]
+    assert (gaps > radius).all(), gaps
     # Only the PF: the MKF gets its own colour back and loses its labels.
     panel.mode_filter.value = "PF (200)"
     mkf = np.asarray(node(tab, "/filters/mkf/cloud").batched_colors).reshape(-1, 3)
     assert (mkf == np.array(tab.session.tracks["mkf"].color)).all()
-    assert not any(n.startswith("/ext/symmetrypanel/modes/mkf/") for n in names(tab))
+    assert mode_label_lines(tab) and not any("MKF" in line for line in mode_label_lines(tab))
     panel.color_modes.value = False
     pf_now = np.asarray(node(tab, "/filters/pf/cloud").batched_colors).reshape(-1, 3)
     assert (pf_now == np.array(pf_colour)).all()
     assert not any(n.startswith("/ext/symmetrypanel/modes/") for n in names(tab))
+
+
+def mode_label_lines(tab) -> list[str]:  # type: ignore[no-untyped-def]
+    """Every line of every mode label in the tab's scene."""
+    labels = [node(tab, n) for n in names(tab) if n.startswith("/ext/symmetrypanel/modes/")]
+    return [line for label in labels for line in label.text.split("\n")]
+
+
+def srgb_to_lab(rgb: tuple[int, int, int]) -> np.ndarray:
+    """CIELAB (D65) of an sRGB colour 0-255, written out from the standard formulas."""
+    c = np.asarray(rgb, dtype=np.float64) / 255
+    c = np.where(c > 0.04045, ((c + 0.055) / 1.055) ** 2.4, c / 12.92)
+    m = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
+    xyz = m @ c / np.array([0.95047, 1.0, 1.08883])
+    f = np.where(xyz > 216 / 24389, np.cbrt(xyz), (24389 / 27 * xyz + 16) / 116)
+    return np.array([116 * f[1] - 16, 500 * (f[0] - f[1]), 200 * (f[1] - f[2])])
+
+
+def test_the_mode_palette_is_far_from_every_filter_colour() -> None:
+    from mepfrnn.kinds import COLORS
+
+    palette = [srgb_to_lab(c) for c in MODE_PALETTE]
+    for colour in MODE_PALETTE:
+        for kind, other in COLORS.items():
+            distance = np.linalg.norm(srgb_to_lab(colour) - srgb_to_lab(other))
+            assert distance >= 30, (colour, kind, distance)
+    pairs = [np.linalg.norm(a - b) for i, a in enumerate(palette) for b in palette[i + 1 :]]
+    assert min(pairs) >= 30
+    assert 28 <= min(lab[0] for lab in palette) and max(lab[0] for lab in palette) <= 75
+    # Sanity of the conversion: white, black, and tab10's blue next to mePFRNN's.
+    np.testing.assert_allclose(srgb_to_lab((255, 255, 255)), [100, 0, 0], atol=0.05)
+    np.testing.assert_allclose(srgb_to_lab((0, 0, 0)), [0, 0, 0], atol=1e-9)
+    near = np.linalg.norm(srgb_to_lab((31, 119, 180)) - srgb_to_lab(COLORS["mepfrnn"]))
+    assert near < 10
+
+
+def _cloud(centres: list[tuple[float, float]], masses: list[float]) -> Modes:
+    """The modes of a synthetic cloud: 50 particles tightly around each centre."""
+    gen = torch.Generator().manual_seed(0)
+    parts, weights = [], []
+    for (x, y), mass in zip(centres, masses, strict=True):
+        xy = torch.tensor([x, y]) + 0.05 * torch.randn(50, 2, generator=gen)
+        parts.append(torch.cat([xy, torch.zeros(50, 1)], dim=1))
+        weights.append(torch.full((50,), mass / 50))
+    return find_modes(torch.cat(parts), torch.cat(weights))
+
+
+def test_mode_labels_of_co_located_modes_are_merged_not_stacked() -> None:
+    pf = _cloud([(2.0, 2.0), (7.0, 7.0)], [0.6, 0.4])
+    mkf = _cloud([(7.1, 7.0), (2.0, 2.1)], [0.7, 0.3])
+    labels = mode_labels([("PF", pf), ("MKF", mkf)], radius=1.0)
+    assert len(labels) == 2  # one per place, not one per mode
+    by_place = {(round(label.x), round(label.y)): label.text.split("\n") for label in labels}
+    assert by_place == {(2, 2): ["PF 1: 60%", "MKF 2: 30%"], (7, 7): ["PF 2: 40%", "MKF 1: 70%"]}
+    positions = {(label.x, label.y) for label in labels}
+    assert len(positions) == len(labels)
+    # Apart by more than the radius: a label each; the anchor is the heaviest mode.
+    apart = mode_labels([("PF", pf), ("MKF", mkf)], radius=0.05)
+    assert len(apart) == 4
+    heavy = next(label for label in labels if label.x > 5)
+    assert heavy.x == pytest.approx(mkf.summary()[0].x)
 
 
 # --- ambiguity ------------------------------------------------------------------------------
@@ -229,48 +313,11 @@ def test_ambiguity_readout_and_plot_follow_the_steps(browser: Browser) -> None:
 # --- failures -------------------------------------------------------------------------------
 
 
-class FlippedMotionPF(Filter):
-    """A constructed failure: a PF fed the motions turned by 180 degrees. In a world with the
-    rot180 symmetry the rot180 twin of the truth explains its inputs, the truth does not, so it
-    settles on that twin."""
-
-    kind = "flippf"
-
-    def __init__(self, inner: Filter) -> None:
-        super().__init__(inner.world, inner.sim, inner.device)
-        self.inner = inner
-
-    @property
-    def num_particles(self) -> int:
-        return self.inner.num_particles
-
-    def reset(
-        self, batch_size: int, *, seed: int | None = None, init_pose: torch.Tensor | None = None
-    ) -> None:
-        self.inner.reset(batch_size, seed=seed, init_pose=init_pose)
-
-    def step(self, motion: torch.Tensor, measurement: torch.Tensor) -> None:
-        self.inner.step(motion * torch.tensor([-1.0, -1.0, 1.0]), measurement)
-
-    def estimate(self) -> torch.Tensor:
-        return self.inner.estimate()
-
-    def particles(self) -> torch.Tensor | None:
-        return self.inner.particles()
-
-    def weights(self) -> torch.Tensor | None:
-        return self.inner.weights()
-
-
 @pytest.fixture
 def flipped(lab: Lab) -> Iterator[Browser]:
-    """A tab that offers the flipped PF (registered only while this fixture lives)."""
-
-    @registry.register_filter("flippf")
-    def build(world, sim, particles, device):  # type: ignore[no-untyped-def]
-        return FlippedMotionPF(build_filter(f"pf:{particles or 100}", world, sim, device))
-
-    try:
+    """A tab that offers the constructed failing filters flippf and shiftpf (registered only
+    while this fixture lives; tests/constructed_filters.py)."""
+    with registered():
         b = open_tab(lab)
         b.tab.player.prefetch = False
         try:
@@ -278,8 +325,6 @@ def flipped(lab: Lab) -> Iterator[Browser]:
         finally:
             b.client.close()
             wait_for(lambda: b.tab.client.client_id not in lab.tabs)
-    finally:
-        registry._FACTORIES.pop("flippf", None)
 
 
 def test_a_failure_search_lists_failures_and_loads_one_at_its_commit_step(
@@ -344,6 +389,82 @@ def test_a_failure_search_lists_failures_and_loads_one_at_its_commit_step(
     tab.controls.seed.value = "5"
     tab.controls.new.value = True  # another trajectory: the overlay goes
     assert "/ext/failurespanel/overlay/error" not in names(tab)
+
+
+def test_lost_elsewhere_runs_are_listed_and_replay_where_the_error_grew(
+    flipped: Browser,
+) -> None:
+    tab, panel = flipped.tab, failures_panel(flipped)
+    panel.filter.value = "shiftpf (100)"
+    panel.count.value = "8"
+    panel.seed.value = "1"
+    panel.run.value = True
+    job = panel.job
+    assert job is not None and job.spec == "shiftpf:100"
+    assert wait_for(lambda: job.state is not SearchState.RUNNING, timeout=30)
+    assert job.state is SearchState.DONE, job.error
+    search = job.result
+    assert search is not None and search.lost_runs, search
+    # Every run is 3 away at the end; those not by chance on a twin are lost elsewhere, and
+    # each lost one was replayed alone (at most MAX_LISTED of them).
+    assert search.num_wrong == 8 and len(search.lost) + len(search.failures) <= 8
+    assert search.num_lost_tried == len(search.lost)
+    listed = [run for _, run in panel.lost_buttons]
+    assert listed == search.lost_runs
+    assert f"**{len(search.lost)}** lost elsewhere" in panel.status.content
+    assert "near no twin" in panel.lost_summary.content
+    for button, run in panel.lost_buttons:
+        assert f"#{run.index} · lost elsewhere · error {run.final_error:.2f}" in button.label
+    # Converged before the shift: the error grew at the shift step.
+    button, run = max(panel.lost_buttons, key=lambda b: b[1].lost_step)
+    assert run.lost_step == SHIFT_AFTER and f"lost from step {SHIFT_AFTER + 1}" in button.label
+
+    tab.controls.time.value = 70
+    button.value = True  # click: load it
+    s = tab.session
+    assert s.time == shown_step(run) == SHIFT_AFTER + 1, last_notice(tab)
+    assert tab.notices[-1].title == "Lost run loaded"
+    batch = simulate(s.world, search.n, s.sim, seed=search.batch_seed)
+    np.testing.assert_allclose(s.trajectory.states, batch.states[run.index].numpy())
+    track = s.tracks["shiftpf"]
+    threshold = search.criteria.error_threshold
+    assert track.error(s.time) > threshold >= track.error(s.time - 1)
+    track.advance_to(s.steps)
+    assert track.error(s.steps) == pytest.approx(run.final_error, rel=1e-4, abs=1e-5)
+    # Drawn: estimate -> truth, the estimate labelled, no twin marker.
+    estimate, truth = track.estimates[s.time - 1, :2], s.trajectory.states[s.time - 1, :2]
+    np.testing.assert_allclose(estimate - truth, SHIFT, atol=threshold)
+    line = node(tab, "/ext/failurespanel/overlay/error").points[0]
+    np.testing.assert_allclose(line[0, :2], estimate, atol=1e-4)
+    np.testing.assert_allclose(line[1, :2], truth, atol=1e-4)
+    label = node(tab, "/ext/failurespanel/overlay/lost")
+    assert label.text == "lost elsewhere"
+    np.testing.assert_allclose(label.position[:2], estimate, atol=1e-4)
+    assert "/ext/failurespanel/overlay/twin" not in names(tab)
+    # A new search clears both lists.
+    panel.count.value = "2"
+    panel.run.value = True
+    assert not panel.lost_buttons and not panel.buttons
+    assert wait_for(lambda: not panel.running, timeout=30)
+
+
+def test_not_reproduced_alone_is_explained_in_plain_words(flipped: Browser) -> None:
+    panel = failures_panel(flipped)
+    panel.filter.value = "flippf (100)"
+    panel.count.value = "2"
+    panel.run.value = True
+    job = panel.job
+    assert job is not None and wait_for(lambda: job.state is SearchState.DONE, timeout=30)
+    search = job.result
+    assert search is not None
+    job.result = search.model_copy(
+        update={"num_unreproduced": 2, "num_lost_unreproduced": 3, "num_lost_tried": 5}
+    )
+    text = panel._status(job)  # the status line shown under the search
+    assert "Not reproduced alone: 2 twin endings and 3 of the 5 lost runs replayed" in text
+    assert "rerun of that trajectory alone did not" in text and "random numbers" in text
+    job.result = search.model_copy(update={"num_unreproduced": 0, "num_lost_unreproduced": 0})
+    assert "Not reproduced" not in panel._status(job)
 
 
 def test_a_search_can_be_cancelled_and_nonsense_is_refused(flipped: Browser) -> None:

@@ -30,8 +30,9 @@ N = 40
 class OracleFilter(Filter):
     """A fake filter that knows the truth of the trajectories of ``simulate(world, n, sim,
     seed)`` (it recognises each by its first measurement) and outputs it -- or, after step
-    ``switch``, its image under ``symmetry`` or NaN (``lost``, a diverged filter).
-    ``only_in_batches`` makes it fail only when run in batches of more than one."""
+    ``switch``, its image under ``symmetry``, NaN (``lost``, a diverged filter) or the truth
+    moved by ``offset`` (lost elsewhere). ``only_in_batches`` makes it fail only when run in
+    batches of more than one."""
 
     kind = "oracle"
 
@@ -44,6 +45,7 @@ class OracleFilter(Filter):
         switch: int = 0,
         lost: bool = False,
         only_in_batches: bool = False,
+        offset: tuple[float, float] | None = None,
     ) -> None:
         super().__init__(world, SIM)
         truth = simulate(world, n, SIM, seed=seed)
@@ -53,6 +55,7 @@ class OracleFilter(Filter):
         }
         self.symmetry, self.switch, self.lost = symmetry, switch, lost
         self.only_in_batches = only_in_batches
+        self.offset = offset
 
     @property
     def num_particles(self) -> int:
@@ -73,6 +76,8 @@ class OracleFilter(Filter):
             pose = torch.full_like(pose, float("nan"))
         elif wrong and self.symmetry is not None:
             pose = self.symmetry.apply(pose)
+        elif wrong and self.offset is not None:
+            pose = pose + torch.tensor([*self.offset, 0.0])
         self.pose = pose
 
     def estimate(self) -> torch.Tensor:
@@ -148,11 +153,50 @@ def test_local_twins_count_only_inside_the_world() -> None:
 
 def test_diverged_estimates_are_lost_not_twin_failures(tmp_path: Path) -> None:
     world = get_world("world10")
-    search = find_failures(OracleFilter(world, lost=True, switch=5), N, sim=SIM)
+    search = find_failures(OracleFilter(world, lost=True, switch=5), N, sim=SIM, max_lost=4)
     assert search.failures == [] and search.num_wrong == N and len(search.lost) == N
     assert search.final_errors == [None] * N
+    # Listed for replay: no finite final error, wrong from the first NaN estimate on.
+    assert [r.index for r in search.lost_runs] == [0, 1, 2, 3]
+    assert all(r.final_error is None and r.lost_step == 5 for r in search.lost_runs)
     save_search(tmp_path / "lost.json", search)
     assert load_search(tmp_path / "lost.json") == search
+
+
+def test_runs_lost_elsewhere_are_replayed_and_listed_with_their_lost_step() -> None:
+    world = get_world("world10")
+    filt = OracleFilter(world, offset=(0.0, 3.0), switch=12)
+    calls: list[tuple[int, int]] = []
+    search = find_failures(filt, N, sim=SIM, max_lost=6, progress=lambda d, t: calls.append((d, t)))
+    twins = {f.index for f in search.failures}  # the offset may land on a twin by chance
+    assert search.num_wrong == N  # 3 away from the truth at the end: every run is wrong
+    assert search.lost == [i for i in range(N) if i not in twins] and len(search.lost) > 6
+    assert [r.index for r in search.lost_runs] == search.lost[:6]
+    assert search.num_lost_tried == 6 and search.num_lost_unreproduced == 0
+    for run in search.lost_runs:
+        # Right up to estimate index 11, 3 away from index 12 on: lost from step 12.
+        assert run.lost_step == 12 and run.verified and run.steps == SIM.steps
+        assert run.final_error == pytest.approx(3.0, abs=1e-4)
+        assert run.filter_seed == search.lost_runs[0].filter_seed + run.index - search.lost[0]
+    assert calls[-1] == (2 * N, 2 * N)
+    assert all(a[0] <= b[0] for a, b in zip(calls, calls[1:], strict=False))
+    # Loaded like a twin failure: the very trajectory, the very replay.
+    run = search.lost_runs[-1]
+    truth = simulate(world, N, SIM, seed=0).states[run.index]
+    trajectory, output = replay_failure(filt, search, run)
+    assert torch.equal(trajectory.states[0], truth)
+    moved = truth[-1] + torch.tensor([0.0, 3.0, 0.0])
+    assert torch.allclose(output.estimates[0, -1], moved, atol=1e-5)
+    # Not asked for: none listed; only lost in batches: tried, none lost alone.
+    assert find_failures(filt, N, sim=SIM).lost_runs == []
+    flaky = OracleFilter(world, offset=(0.0, 3.0), only_in_batches=True)
+    alone = find_failures(flaky, N, sim=SIM, max_lost=5)
+    assert alone.lost_runs == [] and alone.num_lost_unreproduced == alone.num_lost_tried == 5
+    unverified = find_failures(flaky, N, sim=SIM, max_lost=5, verify=False)
+    assert [r.index for r in unverified.lost_runs] == unverified.lost[:5]
+    assert all(not r.verified and r.lost_step == 0 for r in unverified.lost_runs)
+    with pytest.raises(MepfrnnError, match="max_lost"):
+        find_failures(filt, N, sim=SIM, max_lost=-1)
 
 
 def test_passing_a_twin_at_the_end_is_not_a_failure_on_it() -> None:
