@@ -28,6 +28,17 @@ def circular_mean(angles: torch.Tensor, weights: torch.Tensor, dim: int = -1) ->
     return torch.atan2(sin, cos)
 
 
+def nearest_beacons(
+    xy: torch.Tensor, beacons: torch.Tensor, k: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distances (..., k) from positions (..., 2) to the k nearest of ``beacons`` (M, 2),
+    ascending, and those beacons' indices: h(x), the noise-free measurement (differentiable
+    in ``xy``, which the sensor-weighted mePFRNN needs)."""
+    dist = torch.linalg.vector_norm(xy[..., None, :] - beacons, dim=-1)  # (..., M)
+    values, index = torch.topk(dist, k, dim=-1, largest=False, sorted=True)
+    return values, index
+
+
 @dataclass(frozen=True)
 class WorldTensors:
     """A world's occupancy grid and beacons as tensors on one device.
@@ -65,10 +76,7 @@ class WorldTensors:
 
     def nearest_beacons(self, xy: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Distances (..., k) to the k nearest beacons, ascending, and the beacons' indices."""
-        diff = xy[..., None, :] - self.beacons  # (..., M, 2)
-        dist = torch.linalg.vector_norm(diff, dim=-1)
-        values, index = torch.topk(dist, k, dim=-1, largest=False, sorted=True)
-        return values, index
+        return nearest_beacons(xy, self.beacons, k)
 
     def beacon_distances(self, xy: torch.Tensor, k: int) -> torch.Tensor:
         """Sorted distances (..., k) to the k nearest beacons: the noise-free measurement."""

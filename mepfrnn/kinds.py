@@ -7,7 +7,7 @@ from __future__ import annotations
 Color = tuple[int, int, int]
 
 CLASSICAL_KINDS = ("pf", "mkf")
-NEURAL_KINDS = ("mepfrnn", "mepfrnn-w", "pfrnn", "heavygru", "ensemblegru")
+NEURAL_KINDS = ("mepfrnn", "mepfrnn-w", "mepfrnn-s", "pfrnn", "heavygru", "ensemblegru")
 
 #: How each kind is written for people (the kind strings are for files and flags).
 TITLES: dict[str, str] = {
@@ -15,6 +15,7 @@ TITLES: dict[str, str] = {
     "mkf": "MKF",
     "mepfrnn": "mePFRNN",
     "mepfrnn-w": "mePFRNN-W",
+    "mepfrnn-s": "mePFRNN-S",
     "pfrnn": "PFRNN",
     "heavygru": "HeavyGRU",
     "ensemblegru": "EnsembleGRU",
@@ -26,6 +27,7 @@ COLORS: dict[str, Color] = {
     "mkf": (142, 68, 173),
     "mepfrnn": (41, 128, 185),
     "mepfrnn-w": (232, 67, 147),
+    "mepfrnn-s": (0, 172, 193),
     "pfrnn": (39, 174, 96),
     "heavygru": (192, 57, 43),
     "ensemblegru": (160, 110, 60),

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.geometry import nearest_beacons
 from mepfrnn.metrics import LOSSES
 from mepfrnn.models import MODEL_CLASSES, NeuralFilter, NeuralModel, build_model
 from mepfrnn.models.gru import EnsembleGRU, count_parameters
@@ -223,6 +224,37 @@ def test_paper_mepfrnn_weights_stay_uniform_and_mepfrnn_w_fixes_it(world10, tiny
         spreads[kind] = float((out.weights - 1.0 / model.num_particles).abs().max())
     assert spreads["mepfrnn"] < 1e-5
     assert spreads["mepfrnn-w"] > 1e-2
+
+
+def test_mepfrnn_s_weights_are_the_sensor_likelihood_of_each_decoded_pose(world10) -> None:
+    model = make("mepfrnn-s", world10).eval()
+    hidden = torch.rand(2, model.num_particles, model.hidden_size, generator=_seeded(1))
+    poses = model.head(hidden)
+    # The measurement particle 7 of trajectory 0 (and 3 of trajectory 1) would see, noise-free.
+    chosen = torch.tensor([7, 3])
+    measured, _ = nearest_beacons(poses[[0, 1], chosen, :2], model.beacons, SIM.num_beacons)
+    with torch.no_grad():
+        increment = model.weight_increment(hidden, measured)
+    assert increment.argmax(-1).tolist() == chosen.tolist()
+    assert increment[[0, 1], chosen].abs().max() < 1e-4  # log-likelihood 0: a perfect match
+    predicted, _ = nearest_beacons(poses[..., :2], model.beacons, SIM.num_beacons)
+    expected = -((predicted - measured[:, None]) ** 2).sum(-1) / (2 * model.sigma**2)
+    torch.testing.assert_close(increment, expected)
+
+
+def test_mepfrnn_s_carries_no_world_in_its_parameters_or_checkpoint() -> None:
+    models = {name: make("mepfrnn-s", get_world(name)) for name in SHIPPED}
+    counts = {count_parameters(model) for model in models.values()}
+    assert counts == {28_768}  # mePFRNN's 28 802 less its weight MLP (35), plus sigma
+    state = models["world10"].state_dict()
+    assert "beacons" not in state and "log_sigma" in state
+    other = models["world27"]
+    other.load_state_dict(state)  # strict: the same keys and shapes on another world
+    assert other.beacons.shape[0] == len(get_world("world27").beacons)
+
+
+def _seeded(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
 
 
 # --- learning -------------------------------------------------------------------------------

@@ -11,6 +11,7 @@ import torch
 from mepfrnn.cli import main
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.evaluate import FilterEvaluation, ResultRow
+from mepfrnn.kinds import NEURAL_KINDS
 from mepfrnn.plots import require_matplotlib
 from mepfrnn.results import (
     ResultsConfig,
@@ -164,7 +165,7 @@ def test_generate_writes_the_document_and_keeps_other_worlds(tmp_path: Path) -> 
     assert {"results.md", "world10-table1.csv", "world10-table2.csv", "goals.csv"} <= names
     saved = load_results(docs / "results" / "world10.json")
     assert saved.test_size == 12 and saved.sweep_test_size == 5
-    assert saved.missing == ["mepfrnn", "mepfrnn-w", "pfrnn", "heavygru", "ensemblegru"]
+    assert saved.missing == list(NEURAL_KINDS)  # no checkpoints at all
     assert [e.row.filter for e in saved.table1] == ["PF (50)", "MKF (10)"]
     assert [e.row.trajectories for e in saved.table2] == [5, 5]
     assert len(saved.table1[0].per_step_error) == 100

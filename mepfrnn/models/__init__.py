@@ -9,13 +9,13 @@ from typing import Any
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.models.base import ModelConfig, NeuralFilter, NeuralModel, StepOutput
 from mepfrnn.models.gru import EnsembleGRU, HeavyGRU
-from mepfrnn.models.mepfrnn import MePFRNN, MePFRNNW
+from mepfrnn.models.mepfrnn import MePFRNN, MePFRNNS, MePFRNNW
 from mepfrnn.models.pfrnn import PFRNN
 from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World
 
 MODEL_CLASSES: dict[str, type[NeuralModel]] = {
-    cls.kind: cls for cls in (MePFRNN, MePFRNNW, PFRNN, HeavyGRU, EnsembleGRU)
+    cls.kind: cls for cls in (MePFRNN, MePFRNNW, MePFRNNS, PFRNN, HeavyGRU, EnsembleGRU)
 }
 
 
@@ -47,6 +47,7 @@ __all__ = [
     "EnsembleGRU",
     "HeavyGRU",
     "MePFRNN",
+    "MePFRNNS",
     "MePFRNNW",
     "ModelConfig",
     "NeuralFilter",

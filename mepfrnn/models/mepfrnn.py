@@ -31,6 +31,8 @@ for all of them and the LogSumExp normalisation cancels it: the weights stay uni
 
 from __future__ import annotations
 
+import contextlib
+import math
 from typing import Any, ClassVar
 
 import torch
@@ -38,6 +40,7 @@ import torch.nn.functional as F
 from pydantic import Field
 from torch import nn
 
+from mepfrnn.geometry import nearest_beacons
 from mepfrnn.models.fused import Increment
 from mepfrnn.models.particle import ParticleConfig, ParticleGRU
 from mepfrnn.ssm import SimConfig
@@ -114,3 +117,77 @@ class MePFRNNW(MePFRNN):
     kind: ClassVar[str] = "mepfrnn-w"
     weight_sees_hidden: ClassVar[bool] = True
     increment_form: ClassVar[Increment] = "mlp"
+
+
+class MePFRNNSConfig(MePFRNNConfig):
+    """``mepfrnn-s`` sizes: mePFRNN's, plus where the sensor model's sigma starts."""
+
+    sensor_sigma: float = Field(
+        0.3,
+        gt=0.0,
+        le=10.0,
+        description="initial sigma of the Gaussian range likelihood (learned; the PF's 0.3)",
+    )
+
+
+#: The learned sigma is kept in this range: below it the weights of 30 particles collapse onto
+#: one, above it the measurement says nothing.
+SENSOR_SIGMA_RANGE = (0.03, 5.0)
+
+
+class MePFRNNS(MePFRNN):
+    """``mepfrnn-s`` (beyond the paper): the weights carry the measurement through the sensor
+    model itself. Each particle's decoded pose predicts the measurement h(x) (sorted distances
+    to the k nearest beacons, the simulator's own function, mepfrnn.geometry.nearest_beacons),
+    and its log-weight grows by the Gaussian log-likelihood of the actual measurement,
+    ``-|y - h(x_k)|^2 / (2 sigma^2)`` with a learned sigma.
+
+    The beacons are the world's, held as a buffer that is not saved: like the head's world
+    size, they come from the world the model is built for, so the parameters (mePFRNN's minus
+    its weight MLP, plus sigma: 28 768 at the paper's sizes) and the checkpoint do not depend on
+    the world. The learned map of PFRNN is not needed: the beacon positions are known, exactly
+    as the PF knows them. The gradient reaches the pose head through h(x), so the head learns
+    to decode poses that explain the measurements. Runs the plain cell (``fused = False``) in
+    float32: the fused step has no sensor form yet.
+    """
+
+    kind: ClassVar[str] = "mepfrnn-s"
+    Config: ClassVar[type[MePFRNNSConfig]] = MePFRNNSConfig  # type: ignore[assignment]
+
+    config: MePFRNNSConfig
+
+    def __init__(self, config: MePFRNNSConfig, world: World, sim: SimConfig) -> None:
+        super().__init__(config, world, sim)
+        del self.weight_mlp  # the sensor model replaces it
+        beacons = torch.from_numpy(world.beacon_array).float()
+        self.register_buffer("beacons", beacons, persistent=False)
+        self.log_sigma = nn.Parameter(torch.tensor(math.log(config.sensor_sigma)))
+        self.fused = False
+
+    def precision_context(self, batch: int | None = None) -> contextlib.AbstractContextManager:
+        """Always float32: the plain cell mixes autocast's bfloat16 products with float32
+        state, which it cannot (the fused step casts them back; it has no sensor form)."""
+        return contextlib.nullcontext()
+
+    @property
+    def sigma(self) -> torch.Tensor:
+        low, high = SENSOR_SIGMA_RANGE
+        return self.log_sigma.exp().clamp(low, high)
+
+    def encode_inputs(
+        self, inputs: torch.Tensor, context: Any
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        measurement = inputs[..., 3:]
+        motion = F.relu(self.motion_embedding(inputs[..., :3]))
+        embedded = F.relu(self.measurement_embedding(measurement))
+        fused = F.leaky_relu(self.fuse(torch.cat([motion, embedded], -1)))
+        ranges = measurement * self.input_std[3:] + self.input_mean[3:]  # back to world units
+        return torch.cat([fused, measurement], -1), ranges  # weight input: (B, T, k)
+
+    def increment_weights(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        return None, None
+
+    def weight_increment(self, hidden: torch.Tensor, weight_input: torch.Tensor) -> torch.Tensor:
+        predicted, _ = nearest_beacons(self.head(hidden)[..., :2], self.beacons, self.num_beacons)
+        squared_error = (predicted - weight_input.unsqueeze(1)).square().sum(-1)  # (B, K)
+        return squared_error * (-0.5 / self.sigma.square())
