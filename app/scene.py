@@ -22,7 +22,7 @@ import numpy as np
 import viser
 
 from mepfrnn.explain import likelihood_map
-from mepfrnn.filters.pf import PFConfig
+from mepfrnn.filters.pf import DEFAULT_PARTICLES, likelihood_sigma
 from mepfrnn.lab.geometry import (
     ARROW_FACES,
     ARROW_VERTICES,
@@ -47,8 +47,8 @@ BEACON_COLOR = (241, 196, 15)
 TRUTH_COLOR = (25, 25, 25)
 HALO_COLOR = (255, 255, 255)
 MEASURE_COLOR = (214, 48, 49)
-#: The heat map shows the likelihood the PF weights with, on a grid of 4 x 4 points per cell.
-HEAT_LIKELIHOOD = RangeLikelihood(PFConfig().measurement_std)
+#: The heat map shows the likelihood the PF (200) weights with, on a grid of 4 x 4 points per cell.
+HEAT_LIKELIHOOD = RangeLikelihood(likelihood_sigma(DEFAULT_PARTICLES))
 HEAT_PER_CELL = 4
 
 

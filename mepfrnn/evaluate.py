@@ -23,7 +23,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 
 import torch
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, field_validator
 
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters import Filter
@@ -56,6 +56,15 @@ class ResultRow(BaseModel):
     num_particles: int
     parameter_memory_mb: float
     ms_per_step: float | None = Field(description="streaming, one trajectory; None if not timed")
+    likelihood_sigma: float | None = Field(
+        None, description="sigma of the range likelihood the filter weights with (PF, MKF)"
+    )
+
+    @field_validator("ms_per_step", "likelihood_sigma", mode="before")
+    @classmethod
+    def _blank_is_none(cls, value: object) -> object:
+        """A CSV cell left empty (rows_csv writes None so) reads back as None."""
+        return None if value == "" else value
 
 
 class FilterEvaluation(BaseModel):
@@ -189,6 +198,7 @@ def evaluate_filter(
         num_particles=filt.num_particles,
         parameter_memory_mb=filt.parameter_memory_mb,
         ms_per_step=ms,
+        likelihood_sigma=getattr(getattr(filt, "likelihood", None), "sigma", None),
     )
     return FilterEvaluation(row=row, per_step_error=[float(e) for e in per_step])
 
@@ -306,11 +316,12 @@ def table1_markdown(rows: Sequence[ResultRow]) -> str:
 
 def table2_markdown(rows: Sequence[ResultRow]) -> str:
     """The paper's Table 2: accuracy and time against the number of particles."""
-    header = ["Filter", "Particles", "MSE_c", "FSE", "Time (ms/step)"]
+    header = ["Filter", "Particles", "Sigma", "MSE_c", "FSE", "Time (ms/step)"]
     lines = [
         [
             r.kind,
             str(r.num_particles),
+            "-" if r.likelihood_sigma is None else f"{r.likelihood_sigma:g}",
             _mean_std(r.mse_c_mean, r.mse_c_std),
             _mean_std(r.fse_mean, r.fse_std),
             format_ms(r.ms_per_step),

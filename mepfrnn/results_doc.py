@@ -164,6 +164,7 @@ def table2_markdown(results: WorldResults) -> str:
             [
                 r.filter,
                 _int(r.num_particles),
+                _na(r.likelihood_sigma),
                 _mean_std(r.mse_c_mean, r.mse_c_std),
                 _mean_std(r.fse_mean, r.fse_std),
                 format_ms(r.ms_per_step),
@@ -177,6 +178,7 @@ def table2_markdown(results: WorldResults) -> str:
             [
                 f"{r.filter} (for comparison)",
                 _int(r.num_particles),
+                "",
                 _mean_std(r.mse_c_mean, r.mse_c_std),
                 _mean_std(r.fse_mean, r.fse_std),
                 "see Table 1",
@@ -184,7 +186,16 @@ def table2_markdown(results: WorldResults) -> str:
                 "",
             ]
         )
-    header = ["Filter", "Particles", "MSE_c", "FSE", "Time (ms/step)", "Paper MSE_c", "Paper time"]
+    header = [
+        "Filter",
+        "Particles",
+        "Sigma",
+        "MSE_c",
+        "FSE",
+        "Time (ms/step)",
+        "Paper MSE_c",
+        "Paper time",
+    ]
     return markdown_table(header, lines)
 
 
@@ -327,7 +338,10 @@ def document_block(worlds: Sequence[WorldResults], files: Path, plotted: set[str
         "per step filtering ONE trajectory streaming, as in the paper, averaged over a few "
         "trajectories after a warm-up; it depends on the machine and its load (recorded "
         "below). Parameter memory is that of the trainable parameters at float32 (HeavyGRU is "
-        "stored in float16 on disk: see its `weights.pt` size).\n",
+        "stored in float16 on disk: see its `weights.pt` size). Sigma in Table 2 is the "
+        "width of the Gaussian range likelihood the filter weights with: the PF's follows its "
+        "particle count (0.3 up to 1 000, 0.15 at 10 000: the validation sweep in "
+        "`docs/filters.md`), the MKF's r is 0.3.\n",
         settings_markdown(worlds),
         f"The paper's figures. {PAPER_NOTE}\n",
         "## Accuracy goals\n",

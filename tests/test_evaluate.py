@@ -28,6 +28,7 @@ from mepfrnn.evaluate import (
 )
 from mepfrnn.filters.base import Filter
 from mepfrnn.simulate import Trajectories, simulate
+from mepfrnn.specs import build_filter
 from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, get_world
 
@@ -167,11 +168,14 @@ def test_tables_and_csv() -> None:
     assert table[2] == "| pf (200) | 1.5000 (0.2500) | 0.5000 (0.1250) | 0 | 200 | 0.0000 | 0.750 |"
     assert table[3].endswith("| - |")
     assert table2_markdown([row]).splitlines()[2] == (
-        "| pf | 200 | 1.5000 (0.2500) | 0.5000 (0.1250) | 0.750 |"
+        "| pf | 200 | - | 1.5000 (0.2500) | 0.5000 (0.1250) | 0.750 |"
     )
-    parsed = list(csv.DictReader(io.StringIO(rows_csv([row, untimed]))))
+    weighted = row.model_copy(update={"likelihood_sigma": 0.15})
+    assert "| pf | 200 | 0.15 |" in table2_markdown([weighted])
+    parsed = list(csv.DictReader(io.StringIO(rows_csv([row, untimed, weighted]))))
     assert parsed[0]["mse_c_mean"] == "1.5" and parsed[1]["ms_per_step"] == ""
-    assert ResultRow.model_validate({**parsed[0]}) == row  # the CSV round-trips
+    # The CSV round-trips, empty cells (untimed, no likelihood) included.
+    assert [ResultRow.model_validate(p) for p in parsed] == [row, untimed, weighted]
     curves = per_step_csv([FilterEvaluation(row=row, per_step_error=[1.0, 0.5])])
     assert curves.splitlines() == ["step,pf (200)", "1,1.000000", "2,0.500000"]
 
@@ -269,3 +273,16 @@ def test_cli_reports_bad_specs_in_one_line(
     assert main(["evaluate", "--world", "world10", "--filter", "pf:-3"]) == 2
     error = capsys.readouterr().err.strip()
     assert error.startswith("mepfrnn: error:") and "pf:-3" in error and "\n" not in error
+
+
+def test_rows_record_the_likelihood_sigma_each_filter_weights_with(
+    world: World, data: Trajectories
+) -> None:
+    pfs = [build_filter(spec, world, SimConfig(steps=12)) for spec in ("pf:200", "pf:10000")]
+    rows = [
+        evaluate_filter(f, data, spec=spec, timing_trajectories=0).row
+        for f, spec in zip(pfs, ("pf:200", "pf:10000"), strict=True)
+    ]
+    assert [r.likelihood_sigma for r in rows] == [0.3, 0.15]  # by particle count
+    drift = evaluate_filter(Drift(world), data, spec="drift", timing_trajectories=0).row
+    assert drift.likelihood_sigma is None  # a filter without a range likelihood

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from mepfrnn.filters.pf import PFConfig
+from mepfrnn.filters.pf import ParticleFilter, PFConfig, likelihood_sigma
 from mepfrnn.simulate import simulate
 from mepfrnn.specs import build_filter
 from mepfrnn.ssm import LocalizationModel, RangeLikelihood, SimConfig
@@ -34,7 +34,14 @@ def test_range_likelihood_and_the_filters_explicit_choice() -> None:
     assert likelihood.log_weight_(squared.clone()).tolist() == pytest.approx([0.0, -2.0, -8.0])
     world = get_world("world10")
     pf = build_filter("pf:100", world)
-    assert pf.likelihood == RangeLikelihood(PFConfig().measurement_std)  # not the true one
+    assert pf.likelihood == RangeLikelihood(0.3)  # not the true one
+    # By particle count: 0.3 up to 1 000, halving per tenfold more, 0.15 from 10 000 on.
+    sigmas = [likelihood_sigma(k) for k in (10, 200, 1000, 3162, 10_000, 100_000)]
+    assert sigmas == pytest.approx([0.3, 0.3, 0.3, 0.3 * 0.5**0.5, 0.15, 0.15], rel=1e-3)
+    assert build_filter("pf:10000", world).likelihood == RangeLikelihood(0.15)
+    assert ParticleFilter(world, SimConfig(), 10_000, PFConfig(measurement_std=0.4)).likelihood == (
+        RangeLikelihood(0.4)
+    )  # an explicit sigma wins
     true = LocalizationModel(world.tensors(), SimConfig()).true_likelihood()
     assert true.sigma < pf.likelihood.sigma
     assert build_filter("mkf:10", world).likelihood.variance == pytest.approx(0.3**2)

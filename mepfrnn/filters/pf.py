@@ -8,20 +8,23 @@
   ``process_std_heading`` noise, default 0): the object moves along its heading, so the
   displacement reveals it; position and heading are independent given the inputs, so this moves
   no weight.
-* Weight: Gaussian likelihood of all k measured distances against the particle's k nearest beacon
-  distances, both sorted, ``log p = -sum_i (y_i - d_i)^2 / (2 sigma^2)`` with ``sigma =
+* Weight: Gaussian likelihood of all k measured distances against the particle's k nearest
+  beacon distances, both sorted, ``log p = -sum_i (y_i - d_i)^2 / (2 sigma^2)`` with ``sigma =
   measurement_std``. The true noise is uniform on +-0.1 (std 0.058): a bare uniform likelihood
   gives weight 0 to every particle more than 0.1 off in any distance, which with a few hundred
   particles spread over the world is all of them. A Gaussian never reaches 0, ranks particles by
-  how far off they are and, with sigma above the true std (default 0.3, see docs/filters.md),
-  tolerates the particle spacing. The distances d come from a :class:`RangeTable`: those of the
-  centre of the particle's fine cell, at most ``max_error`` (0.022 to 0.039 in the shipped
-  worlds) from the exact ones, for 5 gathers per step instead of a nearest-beacon search.
+  how far off they are and, with sigma above the true std (by default chosen by the particle
+  count, :func:`likelihood_sigma`, see docs/filters.md), tolerates the particle spacing. The
+  distances d come from a :class:`RangeTable`: those of the centre of the particle's fine cell,
+  at most ``max_error`` (0.022 to 0.039 in the shipped worlds) from the exact ones, for 5 gathers
+  per step instead of a nearest-beacon search.
 * Obstacles, resampling, degenerate trajectories and the estimate: see
   :mod:`mepfrnn.filters.particles`.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from pydantic import Field
@@ -39,16 +42,35 @@ DEFAULT_PARTICLES = 200
 class PFConfig(ParticleConfig):
     """PF noise values (standard deviations) and the shared particle options."""
 
-    measurement_std: float = Field(
-        0.3,
+    measurement_std: float | None = Field(
+        None,
         gt=0.0,
-        description="sigma of the Gaussian range likelihood: a choice, wider than the true "
-        "noise's std (0.058 for U[-0.1, 0.1]), which is what works at 200 particles",
+        description="sigma of the Gaussian range likelihood; None: by the particle count "
+        "(likelihood_sigma: 0.3 up to 1 000 particles, halving per tenfold more, 0.15 from "
+        "10 000), always wider than the true noise's std (0.058 for U[-0.1, 0.1])",
     )
     process_std_xy: float = Field(0.02, ge=0.0, description="position noise per step")
     process_std_heading: float = Field(
         0.0, ge=0.0, description="heading noise per step (0: the motion gives the heading)"
     )
+
+
+#: The PF's likelihood sigma by particle count (docs/filters.md, "How wide a likelihood"):
+#: WIDE_SIGMA up to WIDE_UNTIL particles, then halving per tenfold more, never below
+#: NARROW_SIGMA (reached at 10 000; no sweep went beyond, so it is not extrapolated).
+WIDE_SIGMA, NARROW_SIGMA, WIDE_UNTIL = 0.3, 0.15, 1000
+
+
+def likelihood_sigma(num_particles: int) -> float:
+    """The range likelihood's sigma for a PF of ``num_particles``: the validation sweep of
+    benchmarks/pf_sigma_sweep.py found 0.3 best at 200 and 1 000 particles on every shipped
+    world, and at 10 000 the best sigma between 0.1 and 0.3 depending on the world; 0.15 is
+    within 17% of each world's best MSE_c there (0.1 is 42% off on world18, 0.3 3.4x on the
+    labyrinth)."""
+    if num_particles <= WIDE_UNTIL:
+        return WIDE_SIGMA
+    sigma = WIDE_SIGMA * (WIDE_UNTIL / num_particles) ** math.log10(2.0)
+    return max(NARROW_SIGMA, sigma)
 
 
 class ParticleFilter(ParticleFilterBase):
@@ -72,7 +94,9 @@ class ParticleFilter(ParticleFilterBase):
             [c.process_std_xy] * 2 + [c.process_std_heading], device=self.device
         ).view(3, 1, 1)
         self._heading_noise = c.process_std_heading > 0
-        self.likelihood = RangeLikelihood(c.measurement_std)  # the filter's explicit choice
+        # the filter's explicit choice, by default by its particle count
+        sigma = c.measurement_std or likelihood_sigma(self.num_particles)
+        self.likelihood = RangeLikelihood(sigma)
         self._noise = torch.empty(0)
         self._loglik = torch.empty(0)
 
