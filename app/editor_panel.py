@@ -43,19 +43,16 @@ from mepfrnn.errors import MepfrnnError
 from mepfrnn.lab.geometry import (
     ARROW_FACES,
     ARROW_VERTICES,
-    DIAMOND_FACES,
-    DIAMOND_VERTICES,
-    block_mesh,
     floor_mesh,
-    rectangle_outline,
     yaw_wxyz,
 )
 from mepfrnn.lab.panels import Panel, register_panel
 from mepfrnn.lab.scene import (
-    BEACON_COLOR,
-    BORDER_COLOR,
-    WALL_COLOR,
+    Style,
+    add_beacons,
+    add_border,
     add_floor,
+    add_walls,
     top_down_pose,
 )
 from mepfrnn.lab.session import Frame
@@ -585,19 +582,7 @@ class EditorPanel(Panel):
             self._draw_base()
             drawn["size"] = size
         if "blocked" not in drawn or not np.array_equal(drawn["blocked"], d.blocked):
-            vertices, faces = block_mesh(d.blocked, WALL_Z)
-            if len(faces):
-                scene.add_mesh_simple(
-                    self.node("draft/walls"),
-                    vertices,
-                    faces,
-                    color=WALL_COLOR,
-                    flat_shading=True,
-                    side="double",
-                    cast_shadow=False,
-                    receive_shadow=False,
-                )
-            else:
+            if not add_walls(scene, self.node("draft/walls"), d.blocked, WALL_Z):
                 scene.remove_by_name(self.node("draft/walls"))
             drawn["blocked"] = d.blocked
         if "beacons" not in drawn or not np.array_equal(drawn["beacons"], d.beacons):
@@ -623,8 +608,12 @@ class EditorPanel(Panel):
             drawn["pose"] = pose
 
     @property
+    def _style(self) -> Style:
+        return Style.for_size(self.draft.width, self.draft.height)
+
+    @property
     def _unit(self) -> float:
-        return max(1.0, max(self.draft.width, self.draft.height) / 30.0)
+        return self._style.unit
 
     def _draw_base(self) -> None:
         """The draft's root, floor, grid, border, caption and input plane."""
@@ -634,12 +623,7 @@ class EditorPanel(Panel):
         self._handles.clear()
         scene.add_frame(self.node("draft"), show_axes=False, position=(self._offset, 0.0, 0.0))
         add_floor(scene, self.node("draft"), w, h)
-        scene.add_line_segments(
-            self.node("draft/border"),
-            rectangle_outline(w, h, WALL_Z + 0.01),
-            BORDER_COLOR,
-            thickness=0.07 * self._unit,
-        )
+        add_border(scene, self.node("draft"), w, h, WALL_Z + 0.01, 0.07 * self._unit)
         scene.add_label(
             self.node("draft/caption"),
             "Editor draft",
@@ -669,22 +653,13 @@ class EditorPanel(Panel):
             scene.remove_by_name(name)
             self._handles.pop("beacons", None)
             return
-        positions = np.concatenate([beacons, np.full((len(beacons), 1), BEACON_Z)], axis=1)
         handle = self._handles.get("beacons")
         if handle is not None and len(handle.batched_positions) == len(beacons):
-            handle.batched_positions = positions.astype(np.float32)
+            z = np.full((len(beacons), 1), BEACON_Z)
+            handle.batched_positions = np.concatenate([beacons, z], axis=1).astype(np.float32)
             return
-        self._handles["beacons"] = scene.add_batched_meshes_simple(
-            name,
-            DIAMOND_VERTICES * (0.2 * self._unit),
-            DIAMOND_FACES,
-            batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (len(beacons), 1)),
-            batched_positions=positions,
-            batched_colors=BEACON_COLOR,
-            lod="off",
-            flat_shading=True,
-            cast_shadow=False,
-            receive_shadow=False,
+        self._handles["beacons"] = add_beacons(
+            scene, self.node("draft"), beacons, self._style, BEACON_Z
         )
 
     def _draw_analysis(self) -> None:

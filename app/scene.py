@@ -60,7 +60,11 @@ class Style:
 
     @classmethod
     def for_world(cls, world: World) -> Style:
-        return cls(unit=max(1.0, max(world.width, world.height) / 30.0))
+        return cls.for_size(world.width, world.height)
+
+    @classmethod
+    def for_size(cls, width: int, height: int) -> Style:
+        return cls(unit=max(1.0, max(width, height) / 30.0))
 
     @property
     def particle(self) -> float:
@@ -260,6 +264,57 @@ def add_floor(scene: viser.SceneApi, prefix: str, width: int, height: int) -> No
     )
 
 
+def add_walls(scene: viser.SceneApi, name: str, blocked: np.ndarray, height: float) -> bool:
+    """The blocked cells as blocks ``height`` tall, one mesh ``name``; False (nothing drawn)
+    when no cell is blocked."""
+    vertices, faces = block_mesh(blocked, height)
+    if not len(faces):
+        return False
+    scene.add_mesh_simple(
+        name,
+        vertices,
+        faces,
+        color=WALL_COLOR,
+        flat_shading=True,
+        side="double",
+        cast_shadow=False,
+        receive_shadow=False,
+    )
+    return True
+
+
+def add_border(
+    scene: viser.SceneApi, prefix: str, width: int, height: int, z: float, thickness: float
+) -> None:
+    """The outline of a ``width`` x ``height`` world at height ``z``, as ``prefix/border``."""
+    scene.add_line_segments(
+        f"{prefix}/border",
+        rectangle_outline(width, height, z),
+        BORDER_COLOR,
+        thickness=thickness,
+    )
+
+
+def add_beacons(
+    scene: viser.SceneApi, prefix: str, beacons: np.ndarray, style: Style, z: float
+) -> viser.BatchedMeshHandle:
+    """Beacons (n, 2) as diamonds at height ``z``, one batch ``prefix/beacons`` (the Lab's world
+    and the editor's draft look the same)."""
+    positions = np.concatenate([beacons, np.full((len(beacons), 1), z)], axis=1)
+    return scene.add_batched_meshes_simple(
+        f"{prefix}/beacons",
+        DIAMOND_VERTICES * style.beacon,
+        DIAMOND_FACES,
+        batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (len(beacons), 1)),
+        batched_positions=positions,
+        batched_colors=BEACON_COLOR,
+        lod="off",
+        flat_shading=True,
+        cast_shadow=False,
+        receive_shadow=False,
+    )
+
+
 class SceneView:
     """One tab's scene: :meth:`show_world` once per world, :meth:`draw` once per frame."""
 
@@ -284,40 +339,9 @@ class SceneView:
         w, h = world.width, world.height
         s = self.scene
         add_floor(s, "/world", w, h)
-        vertices, faces = block_mesh(world.blocked, WALL_HEIGHT)
-        if len(faces):
-            s.add_mesh_simple(
-                "/world/obstacles",
-                vertices,
-                faces,
-                color=WALL_COLOR,
-                flat_shading=True,
-                side="double",
-                cast_shadow=False,
-                receive_shadow=False,
-            )
-        beacons = world.beacon_array
-        positions = np.concatenate(
-            [beacons, np.full((len(beacons), 1), WALL_HEIGHT + 0.12)], axis=1
-        )
-        s.add_batched_meshes_simple(
-            "/world/beacons",
-            DIAMOND_VERTICES * self.style.beacon,
-            DIAMOND_FACES,
-            batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (len(beacons), 1)),
-            batched_positions=positions,
-            batched_colors=BEACON_COLOR,
-            lod="off",
-            flat_shading=True,
-            cast_shadow=False,
-            receive_shadow=False,
-        )
-        s.add_line_segments(
-            "/world/border",
-            rectangle_outline(w, h, WALL_HEIGHT + 0.01),
-            BORDER_COLOR,
-            thickness=self.style.line * 1.5,
-        )
+        add_walls(s, "/world/obstacles", world.blocked, WALL_HEIGHT)
+        add_beacons(s, "/world", world.beacon_array, self.style, WALL_HEIGHT + 0.12)
+        add_border(s, "/world", w, h, WALL_HEIGHT + 0.01, self.style.line * 1.5)
         z = WALL_HEIGHT + 0.1
         self._truth_path = s.add_line_segments(
             "/truth/path",

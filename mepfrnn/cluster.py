@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import tempfile
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,25 @@ def require_ray() -> Any:
     except ImportError:
         raise MepfrnnError("--ray needs Ray: pip install 'mepfrnn[cluster]'") from None
     return ray
+
+
+def connect_ray(address: str | None, log_to_driver: bool = True) -> Any:
+    """The ``ray`` module, started (``address`` None: a local Ray) or joined to the cluster at
+    ``address`` unless this process already did."""
+    ray = require_ray()
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=log_to_driver)
+    return ray
+
+
+@contextmanager
+def worker_folder(config: TrainConfig, prefix: str) -> Iterator[tuple[Path, TrainConfig]]:
+    """A temporary folder for one run on a Ray worker, and ``config`` with a relative
+    ``data_dir`` moved into it (relative to the driver's folder, it means nothing on a worker)."""
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+        if not Path(config.data_dir).is_absolute():
+            config = config.model_copy(update={"data_dir": str(Path(tmp) / "data")})
+        yield Path(tmp), config
 
 
 @dataclass(frozen=True)
@@ -84,12 +104,10 @@ def train_task(
     world = world_from_json(world_json, "Ray task (world)")
     config = TrainConfig.model_validate_json(config_json)
     label = f"{kind} on {world.name}"
-    with tempfile.TemporaryDirectory(prefix="mepfrnn-ray-") as tmp:
-        out = Path(tmp) / "run"
+    with worker_folder(config, "mepfrnn-ray-") as (tmp, config):
+        out = tmp / "run"
         if files:
             unpack(files, out)
-        if not Path(config.data_dir).is_absolute():
-            config = config.model_copy(update={"data_dir": str(Path(tmp) / "data")})
 
         def on_epoch(line: Any) -> None:
             print(f"{label}: epoch {line.epoch}  val MSE_c {line.val_mse_c}", flush=True)
@@ -108,9 +126,7 @@ def train_task(
 def run_on_ray(runs: Sequence[RayRun], address: str | None) -> list[RayOutcome]:
     """Train every run as a Ray task (see the module docstring); the outcomes in finishing
     order. ``address`` None starts a local Ray, else joins that cluster."""
-    ray = require_ray()
-    if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=True)
+    ray = connect_ray(address)
     task = ray.remote(train_task)
     pending: dict[Any, RayRun] = {}
     for run in runs:
@@ -183,9 +199,7 @@ def evaluate_on_ray(worlds: Sequence[World], config: Any, address: str | None) -
     world's results as it finishes (a failed world raises after the retry). Workers read the
     checkpoints at ``config.checkpoints`` (the same path on every machine, or the shipped ones
     of an installed mepfrnn)."""
-    ray = require_ray()
-    if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=True)
+    ray = connect_ray(address)
     task = ray.remote(evaluate_task).options(
         num_cpus=1, max_retries=1, retry_exceptions=True, name="evaluate world"
     )

@@ -13,14 +13,13 @@ rule for Tune checkpoints). Needs the ``cluster`` extra (Ray).
 from __future__ import annotations
 
 import math
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 
-from mepfrnn.cluster import pack, require_ray, unpack
+from mepfrnn.cluster import connect_ray, pack, unpack, worker_folder
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.train import EpochMetrics, TrainConfig, train
 from mepfrnn.world import World
@@ -58,19 +57,14 @@ def sweep(
         raise MepfrnnError("a sweep needs at least one option with values to try")
     for values in _points(grid):
         trial_config(base, values)  # every point is valid before anything trains
-    ray = require_ray()
+    connect_ray(address, log_to_driver=False)
     from ray import tune
     from ray.tune.schedulers import ASHAScheduler
 
-    if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=False)
-
     def trainable(options: dict[str, Any]) -> None:
         config = trial_config(base, options)
-        with tempfile.TemporaryDirectory(prefix="mepfrnn-trial-") as tmp:
-            run = Path(tmp) / "run"
-            if not Path(config.data_dir).is_absolute():
-                config = config.model_copy(update={"data_dir": str(Path(tmp) / "data")})
+        with worker_folder(config, "mepfrnn-trial-") as (tmp, config):
+            run = tmp / "run"
 
             def on_epoch(line: EpochMetrics) -> None:
                 score = line.val_mse_c if line.val_mse_c is not None else math.inf

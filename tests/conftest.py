@@ -1,12 +1,15 @@
 """Shared fixtures and test models: the shipped worlds, the reference CSV folder (skipped when
-absent), and two tiny neural models (a world-independent and a world-specific one) that make
-training and checkpoint tests take milliseconds. Test modules import the models with
-``from conftest import ...``; subprocesses load this file to register them."""
+absent), the in-process lab and a headless tab on it, headless Chromium, and two tiny neural
+models (a world-independent and a world-specific one) that make training and checkpoint tests
+take milliseconds. Test modules import the models with ``from conftest import ...``;
+subprocesses load this file to register them."""
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 import torch
@@ -17,6 +20,11 @@ from mepfrnn.geometry import wrap_angle
 from mepfrnn.models.base import ModelConfig, NeuralModel, StepOutput
 from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, get_world, world_paths
+
+if TYPE_CHECKING:  # the lab's modules load only for the tests that use them
+    from lab_client import Browser
+
+    from mepfrnn.lab.server import Lab
 
 # The fused step's compile costs seconds per new shape; the suite runs the same code eagerly and
 # tests/test_fused.py checks the compiled kernels against the plain cell.
@@ -45,6 +53,43 @@ def reference_dir() -> Path:
     if not REFERENCE_DIR.is_dir():
         pytest.skip(f"reference maps not found at {REFERENCE_DIR}")
     return REFERENCE_DIR
+
+
+# --- the lab --------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
+    """One lab per module (tests/lab_client.running_lab: copied worlds, no checkpoints); a
+    module that needs another defines its own ``lab``."""
+    from lab_client import running_lab
+
+    with running_lab(tmp_path_factory.mktemp("lab")) as lab:
+        yield lab
+
+
+@pytest.fixture
+def browser(lab: Lab) -> Iterator[Browser]:
+    """A headless client's tab on the module's lab, prefetcher off (lab_client.headless_tab)."""
+    from lab_client import headless_tab
+
+    with headless_tab(lab) as b:
+        yield b
+
+
+@pytest.fixture(scope="session")
+def chromium() -> Path:
+    """Headless Chromium, installed by scripts/install-browser.sh if missing; the test skips
+    when it still cannot be found or Playwright is not installed."""
+    from browser_support import CHROMIUM, install_chromium
+
+    pytest.importorskip("playwright.sync_api")
+    if not install_chromium():
+        pytest.skip(
+            f"Chromium not found at {CHROMIUM} (scripts/install-browser.sh could not "
+            "install it: needs root and apt)"
+        )
+    return CHROMIUM
 
 
 # --- tiny models --------------------------------------------------------------------------

@@ -1,18 +1,24 @@
-"""A browser-less viser client for tests and benchmarks.
+"""The lab in-process for tests and benchmarks: a browser-less viser client, a lab on copied
+worlds, and a client's tab.
 
-It opens the same websocket a browser opens, announces a camera (which is when viser considers
-a client connected and the lab builds its tab) and then drains whatever the server sends, so
-the server does exactly the work it does for a real browser, serialisation and sending
-included.
+:class:`HeadlessClient` opens the same websocket a browser opens, announces a camera (which is
+when viser considers a client connected and the lab builds its tab) and then drains whatever
+the server sends, so the server does exactly the work it does for a real browser, serialisation
+and sending included. :func:`running_lab` starts a lab on private copies of the shipped worlds;
+:func:`open_tab` and :func:`headless_tab` connect a client to it and find the tab it got.
 """
 
 from __future__ import annotations
 
 import asyncio
+import shutil
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import msgspec
 import torch
@@ -20,8 +26,10 @@ import viser
 import websockets
 from viser import _messages
 
+from mepfrnn.lab.server import Lab, LabConfig
+from mepfrnn.lab.tab import Tab
 from mepfrnn.ssm import SimConfig
-from mepfrnn.world import World
+from mepfrnn.world import WORLDS_DIR, World
 
 
 class HeadlessClient:
@@ -110,6 +118,60 @@ def wait_for(
         if time.monotonic() > deadline:
             return bool(predicate())
         time.sleep(interval)
+
+
+@contextmanager
+def running_lab(root: Path, **config: Any) -> Iterator[Lab]:
+    """A lab on a free 127.0.0.1 port over private copies of the shipped worlds
+    (``root/worlds``), its checkpoints, logs and data under ``root``, world10 first and the
+    catalogs polled every 0.2 s; ``config`` overrides any :class:`LabConfig` field. Stopped on
+    leaving."""
+    shutil.copytree(WORLDS_DIR, root / "worlds")
+    defaults: dict[str, Any] = {
+        "port": 0,
+        "worlds_dir": root / "worlds",
+        "checkpoints_dir": root / "checkpoints",
+        "logs_dir": root / "logs",
+        "data_dir": root / "data",
+        "default_world": "world10",
+        "poll_interval": 0.2,
+    }
+    lab = Lab(LabConfig(**{**defaults, **config}))
+    try:
+        yield lab
+    finally:
+        lab.stop()
+
+
+@dataclass
+class Browser:
+    """A headless client on a lab and the tab the lab built for it."""
+
+    client: HeadlessClient
+    tab: Tab
+
+
+def open_tab(lab: Lab) -> Browser:
+    """Connect a :class:`HeadlessClient` to ``lab``; once its tab has drawn its first step."""
+    before = set(lab.tabs)
+    client = HeadlessClient("127.0.0.1", lab.port)
+    assert wait_for(lambda: set(lab.tabs) - before), "the lab built no tab for the client"
+    tab = lab.tabs[(set(lab.tabs) - before).pop()]
+    assert wait_for(lambda: tab.frames_drawn > 0)
+    return Browser(client, tab)
+
+
+@contextmanager
+def headless_tab(lab: Lab) -> Iterator[Browser]:
+    """:func:`open_tab` with the idle prefetcher off (tests count filter steps; it would add
+    some); on leaving, the client is closed and the lab has dropped its tab."""
+    b = open_tab(lab)
+    b.tab.player.prefetch = False
+    try:
+        yield b
+    finally:
+        b.client.close()
+        wait_for(lambda: b.tab.client.client_id not in lab.tabs)
 
 
 def untrained_checkpoint(

@@ -5,7 +5,6 @@ per browser tab, GUI handles driven from Python and the scene read back from the
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import threading
@@ -13,24 +12,30 @@ import time
 import urllib.request
 import weakref
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from lab_client import HeadlessClient, untrained_checkpoint, wait_for
+from lab_client import (
+    Browser,
+    HeadlessClient,
+    open_tab,
+    running_lab,
+    untrained_checkpoint,
+    wait_for,
+)
 from viser import GuiEvent, UploadedFile
 from viser._scene_handles import SceneClickEvent
 
 from mepfrnn.lab.controls import BACK, FORWARD, NO_CHECKPOINT, NO_NATIVE
 from mepfrnn.lab.icons import lab_icons, warm_icons
 from mepfrnn.lab.panels import _PANELS, Panel
-from mepfrnn.lab.server import Lab, LabConfig
+from mepfrnn.lab.server import Lab
 from mepfrnn.lab.session import Frame
 from mepfrnn.lab.tab import Tab
 from mepfrnn.lab.training import JobState
-from mepfrnn.world import WORLDS_DIR, get_world
+from mepfrnn.world import get_world
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -40,48 +45,11 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
     """One lab for the module: private copies of the worlds, untrained checkpoints for
     world10 (mePFRNN fits any world, PFRNN only world10)."""
     root = tmp_path_factory.mktemp("lab")
-    worlds = root / "worlds"
-    shutil.copytree(WORLDS_DIR, worlds)
-    checkpoints = root / "checkpoints"
     world10 = get_world("world10")
-    untrained_checkpoint(checkpoints / "mepfrnn-untrained", "mepfrnn", world10)
-    untrained_checkpoint(checkpoints / "pfrnn-untrained", "pfrnn", world10)
-    config = LabConfig(
-        port=0,
-        worlds_dir=worlds,
-        checkpoints_dir=checkpoints,
-        logs_dir=root / "logs",
-        data_dir=root / "data",
-        default_world="world10",
-        poll_interval=0.2,
-    )
-    lab = Lab(config)
-    yield lab
-    lab.stop()
-
-
-@dataclass
-class Browser:
-    client: HeadlessClient
-    tab: Tab
-
-
-def open_tab(lab: Lab) -> Browser:
-    before = set(lab.tabs)
-    client = HeadlessClient("127.0.0.1", lab.port)
-    assert wait_for(lambda: set(lab.tabs) - before), "the lab built no tab for the client"
-    tab = lab.tabs[(set(lab.tabs) - before).pop()]
-    assert wait_for(lambda: tab.frames_drawn > 0)
-    return Browser(client, tab)
-
-
-@pytest.fixture
-def browser(lab: Lab) -> Iterator[Browser]:
-    b = open_tab(lab)
-    b.tab.player.prefetch = False  # tests count filter steps; the idle prefetcher would add some
-    yield b
-    b.client.close()
-    wait_for(lambda: b.tab.client.client_id not in lab.tabs)
+    untrained_checkpoint(root / "checkpoints" / "mepfrnn-untrained", "mepfrnn", world10)
+    untrained_checkpoint(root / "checkpoints" / "pfrnn-untrained", "pfrnn", world10)
+    with running_lab(root) as lab:
+        yield lab
 
 
 def node(tab: Tab, name: str):  # type: ignore[no-untyped-def]

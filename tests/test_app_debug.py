@@ -5,15 +5,14 @@ from __future__ import annotations
 
 import math
 import re
-import shutil
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 import torch
 from constructed_filters import SHIFT, SHIFT_AFTER, registered
-from lab_client import wait_for
-from test_app import Browser, last_notice, names, node, open_tab
+from lab_client import Browser, headless_tab, wait_for
+from test_app import last_notice, names, node
 
 from mepfrnn.lab.controls import FORWARD
 from mepfrnn.lab.failures_panel import (
@@ -21,7 +20,7 @@ from mepfrnn.lab.failures_panel import (
     SearchState,
     shown_step,
 )
-from mepfrnn.lab.server import Lab, LabConfig
+from mepfrnn.lab.server import Lab
 from mepfrnn.lab.symmetry_panel import (
     GHOST_STYLE,
     MODE_PALETTE,
@@ -32,36 +31,8 @@ from mepfrnn.lab.symmetry_panel import (
 )
 from mepfrnn.modes import Modes, ambiguity, find_modes
 from mepfrnn.simulate import simulate
-from mepfrnn.world import WORLDS_DIR
 
 TWINS = "/ext/symmetrypanel/twins"
-
-
-@pytest.fixture(scope="module")
-def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
-    root = tmp_path_factory.mktemp("lab-debug")
-    shutil.copytree(WORLDS_DIR, root / "worlds")
-    config = LabConfig(
-        port=0,
-        worlds_dir=root / "worlds",
-        checkpoints_dir=root / "checkpoints",
-        logs_dir=root / "logs",
-        data_dir=root / "data",
-        default_world="world10",
-        poll_interval=0.2,
-    )
-    lab = Lab(config)
-    yield lab
-    lab.stop()
-
-
-@pytest.fixture
-def browser(lab: Lab) -> Iterator[Browser]:
-    b = open_tab(lab)
-    b.tab.player.prefetch = False
-    yield b
-    b.client.close()
-    wait_for(lambda: b.tab.client.client_id not in lab.tabs)
 
 
 def symmetry_panel(browser: Browser) -> SymmetryPanel:
@@ -317,14 +288,8 @@ def test_ambiguity_readout_and_plot_follow_the_steps(browser: Browser) -> None:
 def flipped(lab: Lab) -> Iterator[Browser]:
     """A tab that offers the constructed failing filters flippf and shiftpf (registered only
     while this fixture lives; tests/constructed_filters.py)."""
-    with registered():
-        b = open_tab(lab)
-        b.tab.player.prefetch = False
-        try:
-            yield b
-        finally:
-            b.client.close()
-            wait_for(lambda: b.tab.client.client_id not in lab.tabs)
+    with registered(), headless_tab(lab) as b:
+        yield b
 
 
 def test_a_failure_search_lists_failures_and_loads_one_at_its_commit_step(

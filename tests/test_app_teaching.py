@@ -4,23 +4,22 @@ broken checkpoints, refused uploads, values applied on commit) and the teaching 
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from lab_client import untrained_checkpoint, wait_for
-from test_app import Browser, last_notice, node, open_tab, upload
+from lab_client import Browser, running_lab, untrained_checkpoint, wait_for
+from test_app import last_notice, node, upload
 from viser import GuiEvent
 
 from mepfrnn.lab.catalog import CheckpointCatalog, WorldCatalog
 from mepfrnn.lab.controls import NO_NATIVE, SETTLE_S
 from mepfrnn.lab.scene import MAX_DRAWN_PARTICLES
-from mepfrnn.lab.server import Lab, LabConfig
+from mepfrnn.lab.server import Lab
 from mepfrnn.lab.session import Session
-from mepfrnn.world import WORLDS_DIR, get_world
+from mepfrnn.world import get_world
 
 
 def _checkpoint(root: Path, name: str, world: str, mse: float) -> Path:
@@ -36,34 +35,13 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
     """mePFRNN checkpoints for world10 and world18, and a broken one for world18 whose
     manifest is valid (and best: it would be preselected if listed) but whose weights are not."""
     root = tmp_path_factory.mktemp("lab-teaching")
-    shutil.copytree(WORLDS_DIR, root / "worlds")
     checkpoints = root / "checkpoints"
     _checkpoint(checkpoints, "w10", "world10", 3.0)
     _checkpoint(checkpoints, "w18", "world18", 5.0)
     broken = _checkpoint(checkpoints, "w18-broken", "world18", 0.1)
     (broken / "weights.pt").write_bytes(b"not a torch file")
-    lab = Lab(
-        LabConfig(
-            port=0,
-            worlds_dir=root / "worlds",
-            checkpoints_dir=checkpoints,
-            logs_dir=root / "logs",
-            data_dir=root / "data",
-            default_world="world10",
-            poll_interval=0.2,
-        )
-    )
-    yield lab
-    lab.stop()
-
-
-@pytest.fixture
-def browser(lab: Lab) -> Iterator[Browser]:
-    b = open_tab(lab)
-    b.tab.player.prefetch = False
-    yield b
-    b.client.close()
-    wait_for(lambda: b.tab.client.client_id not in lab.tabs)
+    with running_lab(root) as lab:
+        yield lab
 
 
 def type_into(browser: Browser, handle, values: list[object]) -> None:  # type: ignore[no-untyped-def]

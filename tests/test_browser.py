@@ -8,128 +8,70 @@ when Chromium still cannot be found afterwards.
 
 from __future__ import annotations
 
-import contextlib
 import io
 import os
 import re
 import shutil
-import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from lab_client import wait_for
+from browser_support import (
+    OUTPUT,
+    REPO,
+    choose,
+    close_notifications,
+    drawn_fraction,
+    open_page,
+    text_box,
+)
+from lab_client import running_lab, untrained_checkpoint, wait_for
 from PIL import Image
 
-from mepfrnn.lab.server import Lab, LabConfig
+from mepfrnn.lab.server import Lab
+from mepfrnn.world import get_world
 
 pytestmark = pytest.mark.browser
 
 
-def _drawn_fraction(png: bytes) -> tuple[float, int]:
-    """The share of pixels that differ from the most common colour (the background), and the
-    number of distinct colours, of a PNG screenshot."""
-    image = Image.open(io.BytesIO(png)).convert("RGB")
-    counts = image.getcolors(maxcolors=image.width * image.height) or []
-    background = max(count for count, _ in counts)
-    return 1.0 - background / (image.width * image.height), len(counts)
-
-
-REPO = Path(__file__).resolve().parents[1]
-CHROMIUM = Path("/usr/bin/chromium")
-OUTPUT = REPO / "test-output"
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-component-update",
-    "--disable-sync",
-]
-
-
-@pytest.fixture(scope="module")
-def chromium() -> Path:
-    if not CHROMIUM.exists():
-        subprocess.run(
-            ["bash", str(REPO / "scripts" / "install-browser.sh")], check=False, timeout=900
-        )
-    if not CHROMIUM.exists():
-        pytest.skip(
-            f"Chromium not found at {CHROMIUM} (scripts/install-browser.sh could not "
-            "install it: needs root and apt)"
-        )
-    return CHROMIUM
-
-
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
-    root = tmp_path_factory.mktemp("browser-lab")
-    lab = Lab(
-        LabConfig(
-            port=0,
-            checkpoints_dir=root / "checkpoints",
-            logs_dir=root / "logs",
-            default_world="world27",
-        )
-    )
-    yield lab
-    lab.stop()
+    with running_lab(tmp_path_factory.mktemp("browser-lab"), default_world="world27") as lab:
+        yield lab
 
 
 def test_page_renders_and_play_advances_time(chromium: Path, lab: Lab, tmp_path: Path) -> None:
-    sync_api = pytest.importorskip("playwright.sync_api")
     OUTPUT.mkdir(exist_ok=True)
-    with sync_api.sync_playwright() as playwright:
-        context = playwright.chromium.launch_persistent_context(
-            str(tmp_path / "profile"),
-            executable_path=str(chromium),
-            headless=True,
-            args=ARGS,
-            viewport={"width": 1400, "height": 860},
+    with open_page(chromium, lab, tmp_path / "profile") as (page, tab, _):
+        # The canvas renders the world: many colours, and much of it not background.
+        time.sleep(2.0)
+        canvas = page.locator("canvas").first
+        box = canvas.bounding_box()
+        assert box is not None and box["width"] > 300 and box["height"] > 300
+        drawn, colours = drawn_fraction(canvas.screenshot())
+        assert colours > 50 and drawn > 0.05, f"the canvas looks blank ({drawn:.1%} drawn)"
+
+        # Press Play in the browser: time advances on the server and in the page.
+        assert tab.session.time == 1
+        page.get_by_role("button", name="Play").first.click()
+        assert wait_for(lambda: tab.session.time >= 6, timeout=30), tab.session.time
+        page.wait_for_function(
+            "() => /step\\s*\\d+\\s*\\/ 100/.test(document.body.innerText)", timeout=10_000
         )
-        try:
-            page = context.new_page()
-            page.goto(f"http://127.0.0.1:{lab.port}/", timeout=60_000)
-            page.wait_for_selector("canvas", timeout=60_000)
-            assert wait_for(lambda: lab.tabs, timeout=60), "the page never connected"
-            tab = next(iter(lab.tabs.values()))
-            assert wait_for(lambda: tab.frames_drawn > 0, timeout=30)
-            page.get_by_text("Live numbers").first.wait_for(timeout=30_000)
+        shown = _step_in_page(page.inner_text("body"))
+        assert shown is not None and shown > 1
+        page.get_by_role("button", name="Pause").first.click()
+        assert wait_for(lambda: not tab.player.playing, timeout=10)
 
-            # The canvas renders the world: many colours, and much of it not background.
-            time.sleep(2.0)
-            canvas = page.locator("canvas").first
-            box = canvas.bounding_box()
-            assert box is not None and box["width"] > 300 and box["height"] > 300
-            drawn, colours = _drawn_fraction(canvas.screenshot())
-            assert colours > 50 and drawn > 0.05, f"the canvas looks blank ({drawn:.1%} drawn)"
-
-            # Press Play in the browser: time advances on the server and in the page.
-            assert tab.session.time == 1
-            page.get_by_role("button", name="Play").first.click()
-            assert wait_for(lambda: tab.session.time >= 6, timeout=30), tab.session.time
-            page.wait_for_function(
-                "() => /step\\s*\\d+\\s*\\/ 100/.test(document.body.innerText)", timeout=10_000
-            )
-            shown = _step_in_page(page.inner_text("body"))
-            assert shown is not None and shown > 1
-            page.get_by_role("button", name="Pause").first.click()
-            assert wait_for(lambda: not tab.player.playing, timeout=10)
-
-            _close_notifications(page)
-            time.sleep(1.0)
-            page.screenshot(path=str(OUTPUT / "app.png"))
-            drawn, _ = _drawn_fraction((OUTPUT / "app.png").read_bytes())
-            assert drawn > 0.05, f"the page screenshot looks blank ({drawn:.1%} drawn)"
-            if os.environ.get("MEPFRNN_DOCS_SCREENSHOT"):
-                shutil.copy(OUTPUT / "app.png", REPO / "docs" / "app.png")
-        finally:
-            context.close()
+        close_notifications(page)
+        time.sleep(1.0)
+        page.screenshot(path=str(OUTPUT / "app.png"))
+        drawn, _ = drawn_fraction((OUTPUT / "app.png").read_bytes())
+        assert drawn > 0.05, f"the page screenshot looks blank ({drawn:.1%} drawn)"
+        if os.environ.get("MEPFRNN_DOCS_SCREENSHOT"):
+            shutil.copy(OUTPUT / "app.png", REPO / "docs" / "app.png")
 
 
 def _step_in_page(text: str) -> int | None:
@@ -137,45 +79,7 @@ def _step_in_page(text: str) -> int | None:
     return int(match.group(1)) if match else None
 
 
-def _close_notifications(page) -> None:  # type: ignore[no-untyped-def]
-    """Dismiss the browser's own notices (e.g. software WebGL) so the screenshot is clean."""
-    for button in page.locator(".mantine-Notification-closeButton").all():
-        try:
-            button.click(timeout=1000)
-        except Exception:
-            pass
-
-
 # --- issue 12: what a new user met ------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def open_page(chromium: Path, lab: Lab, profile: Path, width: int = 1400, height: int = 860):  # type: ignore[no-untyped-def]
-    """A fresh headless Chromium page on the lab, its console messages collected, and the
-    lab's tab for it (once it has drawn its first step)."""
-    sync_api = pytest.importorskip("playwright.sync_api")
-    before = set(lab.tabs)
-    with sync_api.sync_playwright() as playwright:
-        context = playwright.chromium.launch_persistent_context(
-            str(profile),
-            executable_path=str(chromium),
-            headless=True,
-            args=ARGS,
-            viewport={"width": width, "height": height},
-        )
-        try:
-            page = context.new_page()
-            console: list[tuple[str, str]] = []
-            page.on("console", lambda message: console.append((message.type, message.text)))
-            page.goto(f"http://127.0.0.1:{lab.port}/", timeout=60_000)
-            page.wait_for_selector("canvas", timeout=60_000)
-            assert wait_for(lambda: set(lab.tabs) - before, timeout=60), "never connected"
-            tab = lab.tabs[(set(lab.tabs) - before).pop()]
-            assert wait_for(lambda: tab.frames_drawn > 0, timeout=30)
-            page.get_by_text("Live numbers").first.wait_for(timeout=30_000)
-            yield page, tab, console
-        finally:
-            context.close()
 
 
 def number_box(page, label: str):  # type: ignore[no-untyped-def]
@@ -186,16 +90,6 @@ def number_box(page, label: str):  # type: ignore[no-untyped-def]
     ).first
 
 
-def text_box(page, label: str):  # type: ignore[no-untyped-def]
-    return page.locator(f"xpath=//label[normalize-space()='{label}']/../../..//input").first
-
-
-def choose(page, label: str, option: str) -> None:  # type: ignore[no-untyped-def]
-    """Pick an option of a viser dropdown (a Mantine select) as a user does."""
-    page.locator(f"xpath=//label[normalize-space()='{label}']/../../..//input").first.click()
-    page.get_by_role("option", name=option, exact=True).first.click()
-
-
 def notifications(page) -> str:  # type: ignore[no-untyped-def]
     return " | ".join(page.locator(".mantine-Notification-root").all_inner_texts())
 
@@ -203,24 +97,11 @@ def notifications(page) -> str:  # type: ignore[no-untyped-def]
 @pytest.fixture(scope="module")
 def ckpt_lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
     """A lab with mePFRNN checkpoints trained on world10 and on world18 (untrained weights)."""
-    from lab_client import untrained_checkpoint
-
-    from mepfrnn.world import get_world
-
     root = tmp_path_factory.mktemp("browser-ckpt-lab")
     for name in ("world10", "world18"):
         untrained_checkpoint(root / "checkpoints" / name / "mepfrnn", "mepfrnn", get_world(name))
-    lab = Lab(
-        LabConfig(
-            port=0,
-            checkpoints_dir=root / "checkpoints",
-            logs_dir=root / "logs",
-            data_dir=root / "data",
-            default_world="world10",
-        )
-    )
-    yield lab
-    lab.stop()
+    with running_lab(root) as lab:
+        yield lab
 
 
 def test_a_world_switch_shows_the_new_worlds_checkpoint(
@@ -320,7 +201,7 @@ def test_the_measurement_lines_are_drawn_and_can_be_hidden(
     from mepfrnn.lab.scene import MEASURE_COLOR
 
     with open_page(chromium, lab, tmp_path / "profile") as (page, tab, _):
-        _close_notifications(page)
+        close_notifications(page)
         time.sleep(1.5)
         canvas = page.locator("canvas").first
         shown = _pixels_near(canvas.screenshot(), MEASURE_COLOR)
@@ -352,7 +233,7 @@ def test_phase_stepping_in_the_page(chromium: Path, lab: Lab, tmp_path: Path) ->
         choose(page, "PF resampling", "systematic")
         assert wait_for(lambda: tab.session.slots["pf"].resampling == "systematic", timeout=10)
         assert tab.session.tracks["pf"].filter.config.resampling == "systematic"
-        _close_notifications(page)
+        close_notifications(page)
         OUTPUT.mkdir(exist_ok=True)
         page.screenshot(path=str(OUTPUT / "phases.png"))
 
@@ -385,7 +266,7 @@ def _orange_pixels(png: bytes) -> int:
 
 def test_clouds_hide_from_the_show_folder(chromium: Path, lab: Lab, tmp_path: Path) -> None:
     with open_page(chromium, lab, tmp_path / "profile", 1600, 1000) as (page, tab, _):
-        _close_notifications(page)
+        close_notifications(page)
         with tab.session.lock:
             for handle in (
                 tab.controls.show_measurement,
@@ -397,7 +278,7 @@ def test_clouds_hide_from_the_show_folder(chromium: Path, lab: Lab, tmp_path: Pa
             tab.controls.slots["pf"].particles.value = 2000
             tab.controls.world.value = "world10"  # small: big glyphs
         time.sleep(2.0)
-        _close_notifications(page)
+        close_notifications(page)
         time.sleep(0.5)
         canvas = page.locator("canvas").first
         shown = _orange_pixels(canvas.screenshot())
@@ -459,7 +340,7 @@ def test_exports_download_a_png_and_a_csv(chromium: Path, lab: Lab, tmp_path: Pa
             page.get_by_role("button", name="Step as PNG").first.click()
         png = Path(download.value.path()).read_bytes()
         assert download.value.suggested_filename.endswith("-step1.png")
-        drawn, colours = _drawn_fraction(png)
+        drawn, colours = drawn_fraction(png)
         assert Image.open(io.BytesIO(png)).size == (1280, 720)
         assert drawn > 0.05 and colours > 20, (drawn, colours)
 

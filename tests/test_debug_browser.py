@@ -9,116 +9,33 @@ with a dozen trajectories, so each takes a second or two.
 
 from __future__ import annotations
 
-import contextlib
 import io
-import math
 import re
-import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+from browser_support import OUTPUT, canvas_point, choose, close_notifications, open_page, text_box
 from constructed_filters import SHIFT_AFTER, registered
-from lab_client import wait_for
+from lab_client import running_lab, wait_for
 from PIL import Image
 
 from mepfrnn.lab.failures_panel import FAILURE_COLOR, FailuresPanel, SearchState
-from mepfrnn.lab.server import Lab, LabConfig
+from mepfrnn.lab.server import Lab
 from mepfrnn.lab.symmetry_panel import MODE_PALETTE, SymmetryPanel
 from mepfrnn.lab.tab import Tab
-from mepfrnn.world import WORLDS_DIR
 
 pytestmark = pytest.mark.browser
-
-# Launch flags as in tests/test_browser.py (copied: browser tests do not import each other).
-REPO = Path(__file__).resolve().parents[1]
-CHROMIUM = Path("/usr/bin/chromium")
-OUTPUT = REPO / "test-output"
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-component-update",
-    "--disable-sync",
-]
-
-
-@pytest.fixture(scope="module")
-def chromium() -> Path:
-    if not CHROMIUM.exists():
-        pytest.skip(f"Chromium not found at {CHROMIUM} (scripts/install-browser.sh installs it)")
-    return CHROMIUM
 
 
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
-    """A lab on world10 whose tabs offer the constructed failing filters."""
+    """A lab on world10 whose tabs offer the constructed failing filters, prefetcher off."""
     root = tmp_path_factory.mktemp("debug-browser")
-    shutil.copytree(WORLDS_DIR, root / "worlds")
-    with registered():
-        lab = Lab(
-            LabConfig(
-                port=0,
-                worlds_dir=root / "worlds",
-                checkpoints_dir=root / "checkpoints",
-                logs_dir=root / "logs",
-                data_dir=root / "data",
-                default_world="world10",
-                poll_interval=0.2,
-            )
-        )
+    with registered(), running_lab(root, prefetch=False) as lab:
         yield lab
-        lab.stop()
-
-
-@contextlib.contextmanager
-def open_page(chromium: Path, lab: Lab, profile: Path):  # type: ignore[no-untyped-def]
-    """A fresh headless Chromium page on the lab and the lab's tab for it."""
-    sync_api = pytest.importorskip("playwright.sync_api")
-    before = set(lab.tabs)
-    with sync_api.sync_playwright() as playwright:
-        context = playwright.chromium.launch_persistent_context(
-            str(profile),
-            executable_path=str(chromium),
-            headless=True,
-            args=ARGS,
-            viewport={"width": 1400, "height": 860},
-        )
-        try:
-            page = context.new_page()
-            page.goto(f"http://127.0.0.1:{lab.port}/", timeout=60_000)
-            page.wait_for_selector("canvas", timeout=60_000)
-            assert wait_for(lambda: set(lab.tabs) - before, timeout=60), "never connected"
-            tab = lab.tabs[(set(lab.tabs) - before).pop()]
-            assert wait_for(lambda: tab.frames_drawn > 0, timeout=30)
-            tab.player.prefetch = False
-            page.get_by_text("Live numbers").first.wait_for(timeout=30_000)
-            yield page, tab
-        finally:
-            context.close()
-
-
-def close_notifications(page) -> None:  # type: ignore[no-untyped-def]
-    for button in page.locator(".mantine-Notification-closeButton").all():
-        try:
-            button.click(timeout=1000)
-        except Exception:
-            pass
-
-
-def text_box(page, label: str):  # type: ignore[no-untyped-def]
-    return page.locator(f"xpath=//label[normalize-space()='{label}']/../../..//input").first
-
-
-def choose(page, label: str, option: str) -> None:  # type: ignore[no-untyped-def]
-    """Pick an option of a viser dropdown (a Mantine select) as a user does."""
-    text_box(page, label).click()
-    page.get_by_role("option", name=option, exact=True).first.click()
 
 
 def wait_text(page, text: str, timeout: float = 30) -> None:  # type: ignore[no-untyped-def]
@@ -141,26 +58,6 @@ def magenta(image: np.ndarray) -> np.ndarray:
 def canvas_image(page) -> np.ndarray:  # type: ignore[no-untyped-def]
     png = page.locator("canvas").first.screenshot()
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
-
-
-def _rotation(wxyz: np.ndarray) -> np.ndarray:
-    w, x, y, z = wxyz
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def canvas_point(tab: Tab, size: tuple[int, int], point: np.ndarray) -> tuple[float, float]:
-    """Where the world point (x, y, z) appears in a canvas screenshot of ``size`` (W, H),
-    from the browser's camera (viser: OpenCV convention, +z forward, +y down; vertical fov)."""
-    camera = tab.client.camera
-    local = _rotation(np.asarray(camera.wxyz)).T @ (point - np.asarray(camera.position))
-    focal = (size[1] / 2) / math.tan(camera.fov / 2)
-    return size[0] / 2 + focal * local[0] / local[2], size[1] / 2 + focal * local[1] / local[2]
 
 
 def overlay_pixels_near(tab: Tab, image: np.ndarray, xy: np.ndarray, radius: float) -> int:
@@ -206,7 +103,7 @@ def hide_measurement(page, tab: Tab) -> None:  # type: ignore[no-untyped-def]
 def test_a_searched_twin_failure_loads_and_is_drawn_in_the_page(
     chromium: Path, lab: Lab, tmp_path: Path
 ) -> None:
-    with open_page(chromium, lab, tmp_path / "profile") as (page, tab):
+    with open_page(chromium, lab, tmp_path / "profile") as (page, tab, _):
         hide_measurement(page, tab)
         panel = run_search(page, tab, "flippf (100)", 12, 3)
         search = panel.job.result
@@ -251,7 +148,7 @@ def test_a_searched_twin_failure_loads_and_is_drawn_in_the_page(
 def test_a_run_lost_elsewhere_is_listed_and_loads_from_the_page(
     chromium: Path, lab: Lab, tmp_path: Path
 ) -> None:
-    with open_page(chromium, lab, tmp_path / "profile") as (page, tab):
+    with open_page(chromium, lab, tmp_path / "profile") as (page, tab, _):
         hide_measurement(page, tab)
         panel = run_search(page, tab, "shiftpf (100)", 6, 1)
         search = panel.job.result
@@ -286,7 +183,7 @@ def test_a_run_lost_elsewhere_is_listed_and_loads_from_the_page(
 def test_colour_by_mode_in_the_page_uses_its_own_palette_and_merges_labels(
     chromium: Path, lab: Lab, tmp_path: Path
 ) -> None:
-    with open_page(chromium, lab, tmp_path / "profile") as (page, tab):
+    with open_page(chromium, lab, tmp_path / "profile") as (page, tab, _):
         (panel,) = [p for p in tab.panels if isinstance(p, SymmetryPanel)]
         with tab.session.lock:
             for kind in ("flippf", "shiftpf"):

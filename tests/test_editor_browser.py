@@ -6,93 +6,32 @@ It also writes ``test-output/editor.png`` (with ``MEPFRNN_DOCS_SCREENSHOT=1`` al
 
 from __future__ import annotations
 
-import io
-import math
 import os
 import shutil
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+from browser_support import (
+    OUTPUT,
+    REPO,
+    canvas_point,
+    choose,
+    close_notifications,
+    drawn_fraction,
+    open_page,
+    text_box,
+)
 from lab_client import wait_for
-from PIL import Image
 
 from mepfrnn.lab.editor_panel import EditorPanel
-from mepfrnn.lab.server import Lab, LabConfig
+from mepfrnn.lab.server import Lab
 from mepfrnn.lab.tab import Tab
 from mepfrnn.symmetry import world_symmetries
-from mepfrnn.world import WORLDS_DIR, load_world
+from mepfrnn.world import load_world
 
 pytestmark = pytest.mark.browser
-
-# Launch flags and helpers as in tests/test_browser.py (copied: no test imports another).
-REPO = Path(__file__).resolve().parents[1]
-CHROMIUM = Path("/usr/bin/chromium")
-OUTPUT = REPO / "test-output"
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-component-update",
-    "--disable-sync",
-]
-
-
-def _drawn_fraction(png: bytes) -> float:
-    """The share of pixels that differ from the most common colour (the background)."""
-    image = Image.open(io.BytesIO(png)).convert("RGB")
-    counts = image.getcolors(maxcolors=image.width * image.height) or []
-    return 1.0 - max(count for count, _ in counts) / (image.width * image.height)
-
-
-def _close_notifications(page) -> None:  # type: ignore[no-untyped-def]
-    """Dismiss the browser's own notices (e.g. software WebGL) so the screenshot is clean."""
-    for button in page.locator(".mantine-Notification-closeButton").all():
-        try:
-            button.click(timeout=1000)
-        except Exception:
-            pass
-
-
-@pytest.fixture(scope="module")
-def chromium() -> Path:
-    if not CHROMIUM.exists():
-        pytest.skip(f"Chromium not found at {CHROMIUM} (scripts/install-browser.sh installs it)")
-    return CHROMIUM
-
-
-@pytest.fixture(scope="module")
-def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
-    root = tmp_path_factory.mktemp("editor-browser")
-    shutil.copytree(WORLDS_DIR, root / "worlds")
-    lab = Lab(
-        LabConfig(
-            port=0,
-            worlds_dir=root / "worlds",
-            checkpoints_dir=root / "checkpoints",
-            logs_dir=root / "logs",
-            default_world="world10",
-            poll_interval=0.2,
-        )
-    )
-    yield lab
-    lab.stop()
-
-
-def _rotation(wxyz: np.ndarray) -> np.ndarray:
-    w, x, y, z = wxyz
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def screen_point(
@@ -100,126 +39,92 @@ def screen_point(
 ) -> tuple[float, float]:
     """Where the draft's floor point (x, y) appears on the page, from the browser's camera
     (viser's camera frame: OpenCV convention, +z forward, +y down; ``fov`` vertical)."""
-    camera = tab.client.camera
     point = np.array([x + panel._offset, y, 0.0])
-    local = _rotation(np.asarray(camera.wxyz)).T @ (point - np.asarray(camera.position))
-    focal = (box["height"] / 2) / math.tan(camera.fov / 2)
-    return (
-        box["x"] + box["width"] / 2 + focal * local[0] / local[2],
-        box["y"] + box["height"] / 2 + focal * local[1] / local[2],
-    )
-
-
-def text_field(page, label: str):  # type: ignore[no-untyped-def]
-    """The text box in the same GUI row as a viser label."""
-    row = page.locator(f"label:text-is('{label}')").first.locator("xpath=../../..")
-    return row.locator("input, textarea").first
-
-
-def choose(page, label: str, option: str) -> None:  # type: ignore[no-untyped-def]
-    """Pick an option of a viser dropdown (a Mantine select) by its label."""
-    page.get_by_label(label, exact=True).first.click()
-    page.get_by_role("option", name=option, exact=True).first.click()
+    u, v = canvas_point(tab, (box["width"], box["height"]), point)
+    return box["x"] + u, box["y"] + v
 
 
 def test_draw_a_symmetric_world_save_it_and_use_it(
     chromium: Path, lab: Lab, tmp_path: Path
 ) -> None:
-    sync_api = pytest.importorskip("playwright.sync_api")
     OUTPUT.mkdir(exist_ok=True)
-    with sync_api.sync_playwright() as playwright:
-        context = playwright.chromium.launch_persistent_context(
-            str(tmp_path / "profile"),
-            executable_path=str(chromium),
-            headless=True,
-            args=ARGS,
-            viewport={"width": 1400, "height": 860},
+    with open_page(chromium, lab, tmp_path / "profile") as (page, tab, _):
+        (panel,) = [p for p in tab.panels if isinstance(p, EditorPanel)]
+
+        # A new 6x6 grid, the D4 tool.
+        page.get_by_role("tab", name="Editor").click()
+        for label in ("Width", "Height"):
+            field = page.get_by_label(label, exact=True).first
+            field.fill("6")
+            field.press("Enter")
+        assert wait_for(lambda: panel.width.value == 6 and panel.height.value == 6)
+        page.get_by_role("button", name="New empty grid").click()
+        assert wait_for(lambda: (panel.draft.width, panel.draft.height) == (6, 6))
+        choose(page, "Symmetric tool", "D4")
+        assert wait_for(lambda: panel.draft.tool == "D4")
+        time.sleep(1.0)  # the camera settles on the draft
+        box = page.locator("canvas").first.bounding_box()
+        assert box is not None
+
+        # Click one wall and one beacon: the tool copies them to their 4 and 8 images.
+        page.mouse.click(*screen_point(tab, panel, box, 1.5, 1.5))
+        assert wait_for(lambda: panel.draft.blocked.sum() == 4, timeout=10)
+        assert {tuple(c) for c in np.argwhere(panel.draft.blocked)} == {
+            (1, 1), (1, 4), (4, 1), (4, 4)
+        }  # fmt: skip
+        choose(page, "Click does", "Beacons")
+        page.mouse.click(*screen_point(tab, panel, box, 0.5, 2.5))
+        assert wait_for(lambda: len(panel.draft.beacons) == 8, timeout=10)
+        assert np.abs(panel.draft.beacons - [0.5, 2.5]).max(1).min() < 0.15
+
+        # The page reports the group (and a valid world).
+        page.wait_for_function(
+            "() => document.body.innerText.includes('Group: D4')", timeout=30_000
         )
-        try:
-            page = context.new_page()
-            page.goto(f"http://127.0.0.1:{lab.port}/", timeout=60_000)
-            page.wait_for_selector("canvas", timeout=60_000)
-            assert wait_for(lambda: lab.tabs, timeout=60), "the page never connected"
-            tab = next(iter(lab.tabs.values()))
-            assert wait_for(lambda: tab.frames_drawn > 0, timeout=30)
-            (panel,) = [p for p in tab.panels if isinstance(p, EditorPanel)]
+        assert "valid world" in page.inner_text("body")
 
-            # A new 6x6 grid, the D4 tool.
-            page.get_by_role("tab", name="Editor").click()
-            for label in ("Width", "Height"):
-                field = page.get_by_label(label, exact=True).first
-                field.fill("6")
-                field.press("Enter")
-            assert wait_for(lambda: panel.width.value == 6 and panel.height.value == 6)
-            page.get_by_role("button", name="New empty grid").click()
-            assert wait_for(lambda: (panel.draft.width, panel.draft.height) == (6, 6))
-            choose(page, "Symmetric tool", "D4")
-            assert wait_for(lambda: panel.draft.tool == "D4")
-            time.sleep(1.0)  # the camera settles on the draft
-            box = page.locator("canvas").first.bounding_box()
-            assert box is not None
+        # Name it and save it.
+        name = text_box(page, "World name")
+        name.fill("browser-ring")
+        name.press("Enter")
+        assert wait_for(lambda: panel.draft.name == "browser-ring")
+        page.get_by_role("button", name="Save").click()
+        saved = lab.worlds.directory / "browser-ring.json"
+        assert wait_for(saved.is_file, timeout=10), tab.notices[-3:]
+        world = load_world(saved)
+        exact = [s for s in world_symmetries(world) if s.kind == "exact"]
+        assert len(exact) == 8 and len(world.beacons) == 8
 
-            # Click one wall and one beacon: the tool copies them to their 4 and 8 images.
-            page.mouse.click(*screen_point(tab, panel, box, 1.5, 1.5))
-            assert wait_for(lambda: panel.draft.blocked.sum() == 4, timeout=10)
-            assert {tuple(c) for c in np.argwhere(panel.draft.blocked)} == {
-                (1, 1), (1, 4), (4, 1), (4, 4)
-            }  # fmt: skip
-            choose(page, "Click does", "Beacons")
-            page.mouse.click(*screen_point(tab, panel, box, 0.5, 2.5))
-            assert wait_for(lambda: len(panel.draft.beacons) == 8, timeout=10)
-            assert np.abs(panel.draft.beacons - [0.5, 2.5]).max(1).min() < 0.15
+        # The Lab tab lists it; choosing it there shows it.
+        page.get_by_role("tab", name="Lab").click()
+        choose(page, "World", "browser-ring")
+        assert wait_for(
+            lambda: tab.session.world is not None and tab.session.world.name == "browser-ring",
+            timeout=20,
+        )
+        page.wait_for_function(
+            "() => document.body.innerText.includes('8 beacons')", timeout=10_000
+        )
 
-            # The page reports the group (and a valid world).
-            page.wait_for_function(
-                "() => document.body.innerText.includes('Group: D4')", timeout=30_000
-            )
-            assert "valid world" in page.inner_text("body")
-
-            # Name it and save it.
-            name = text_field(page, "World name")
-            name.fill("browser-ring")
-            name.press("Enter")
-            assert wait_for(lambda: panel.draft.name == "browser-ring")
-            page.get_by_role("button", name="Save").click()
-            saved = lab.worlds.directory / "browser-ring.json"
-            assert wait_for(saved.is_file, timeout=10), tab.notices[-3:]
-            world = load_world(saved)
-            exact = [s for s in world_symmetries(world) if s.kind == "exact"]
-            assert len(exact) == 8 and len(world.beacons) == 8
-
-            # The Lab tab lists it; choosing it there shows it.
-            page.get_by_role("tab", name="Lab").click()
-            choose(page, "World", "browser-ring")
-            assert wait_for(
-                lambda: tab.session.world is not None and tab.session.world.name == "browser-ring",
-                timeout=20,
-            )
-            page.wait_for_function(
-                "() => document.body.innerText.includes('8 beacons')", timeout=10_000
-            )
-
-            # The docs picture: world10 with one extra beacon near a corner, its ambiguity map.
-            page.get_by_role("tab", name="Editor").click()
-            panel.copy_world("world10", tab.client)
-            panel.symmetry.value = "none"
-            panel.click_tool.value = "Beacons"
-            panel.click(1.5, 1.5)
-            panel.click_tool.value = "Pose (twins)"
-            panel.click(7.3, 6.6)
-            assert panel.wait_idle()
-            assert panel.analysis.amap is not None and 0 < panel.analysis.amap.ambiguous_share < 1
-            page.wait_for_function(
-                "() => document.body.innerText.includes('of places have a look-alike')",
-                timeout=10_000,
-            )
-            page.get_by_text("Draft", exact=True).first.click()  # fold: show the Live part
-            page.get_by_text("Edit", exact=True).first.click()
-            _close_notifications(page)
-            time.sleep(1.5)
-            page.screenshot(path=str(OUTPUT / "editor.png"))
-            assert _drawn_fraction((OUTPUT / "editor.png").read_bytes()) > 0.05
-            if os.environ.get("MEPFRNN_DOCS_SCREENSHOT"):
-                shutil.copy(OUTPUT / "editor.png", REPO / "docs" / "editor.png")
-        finally:
-            context.close()
+        # The docs picture: world10 with one extra beacon near a corner, its ambiguity map.
+        page.get_by_role("tab", name="Editor").click()
+        panel.copy_world("world10", tab.client)
+        panel.symmetry.value = "none"
+        panel.click_tool.value = "Beacons"
+        panel.click(1.5, 1.5)
+        panel.click_tool.value = "Pose (twins)"
+        panel.click(7.3, 6.6)
+        assert panel.wait_idle()
+        assert panel.analysis.amap is not None and 0 < panel.analysis.amap.ambiguous_share < 1
+        page.wait_for_function(
+            "() => document.body.innerText.includes('of places have a look-alike')",
+            timeout=10_000,
+        )
+        page.get_by_text("Draft", exact=True).first.click()  # fold: show the Live part
+        page.get_by_text("Edit", exact=True).first.click()
+        close_notifications(page)
+        time.sleep(1.5)
+        page.screenshot(path=str(OUTPUT / "editor.png"))
+        assert drawn_fraction((OUTPUT / "editor.png").read_bytes())[0] > 0.05
+        if os.environ.get("MEPFRNN_DOCS_SCREENSHOT"):
+            shutil.copy(OUTPUT / "editor.png", REPO / "docs" / "editor.png")

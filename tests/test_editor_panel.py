@@ -5,54 +5,25 @@ from __future__ import annotations
 
 import asyncio
 import json
-import shutil
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from lab_client import HeadlessClient, wait_for
+from lab_client import Browser, HeadlessClient, wait_for
 from viser import UploadedFile
 from viser._scene_handles import SceneNodePointerEvent
 
 from mepfrnn.lab.editor_panel import BEACONS, DELETE, WALLS, EditorPanel, ambiguity_rgba
-from mepfrnn.lab.server import Lab, LabConfig
+from mepfrnn.lab.server import Lab
 from mepfrnn.lab.tab import Tab
 from mepfrnn.symmetry import world_symmetries
-from mepfrnn.world import WORLDS_DIR, get_world, load_world
-
-
-@pytest.fixture(scope="module")
-def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
-    root = tmp_path_factory.mktemp("editor-lab")
-    worlds = root / "worlds"
-    shutil.copytree(WORLDS_DIR, worlds)
-    lab = Lab(
-        LabConfig(
-            port=0,
-            worlds_dir=worlds,
-            checkpoints_dir=root / "checkpoints",
-            logs_dir=root / "logs",
-            data_dir=root / "data",
-            default_world="world10",
-            poll_interval=0.2,
-        )
-    )
-    yield lab
-    lab.stop()
+from mepfrnn.world import get_world, load_world
 
 
 @pytest.fixture
-def tab(lab: Lab) -> Iterator[Tab]:
-    before = set(lab.tabs)
-    client = HeadlessClient("127.0.0.1", lab.port)
-    assert wait_for(lambda: set(lab.tabs) - before)
-    tab = lab.tabs[(set(lab.tabs) - before).pop()]
-    assert wait_for(lambda: tab.frames_drawn > 0)
-    tab.player.prefetch = False
-    yield tab
-    client.close()
+def tab(browser: Browser) -> Tab:
+    return browser.tab
 
 
 def editor(tab: Tab) -> EditorPanel:
