@@ -38,6 +38,13 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {text} (see {self.prog} --help)\n")
 
 
+def one_line(text: str) -> str:
+    """``text`` as one line: every line break (all that ``str.splitlines`` knows: also \\x1c to
+    \\x1e, \\x85, U+2028) and other unprintable character written as its escape, so a bad value
+    quoted in a message is shown, not obeyed."""
+    return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="mepfrnn", description="Particle-filter localization: simulate, train, evaluate, serve"
@@ -55,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         work_root()  # refuse to run (and write) inside the installed package
         return int(args.func(args) or 0)
     except MepfrnnError as error:
-        print(f"mepfrnn: error: {error}", file=sys.stderr)
+        print(f"mepfrnn: error: {one_line(str(error))}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # `mepfrnn worlds | head`: the reader left, nothing is wrong
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

@@ -284,7 +284,9 @@ def test_clouds_hide_from_the_show_folder(chromium: Path, lab: Lab, tmp_path: Pa
         shown = _orange_pixels(canvas.screenshot())
         page.get_by_text("Particle clouds", exact=True).first.click()
         assert wait_for(lambda: not tab.controls.show_clouds.value, timeout=10)
-        assert tab.client.scene.get_handle_by_name("/filters/pf/cloud") is None
+        # The value arrives first, the redraw it causes right after (under load: later).
+        cloud = "/filters/pf/cloud"
+        assert wait_for(lambda: tab.client.scene.get_handle_by_name(cloud) is None, timeout=10)
         time.sleep(2.0)
         hidden = _orange_pixels(canvas.screenshot())
         assert shown > 100 and hidden < shown / 4, (shown, hidden)

@@ -233,6 +233,15 @@ def test_bad_values_are_one_line_and_exit_2(
     assert not (tmp_path / "run").exists()
 
 
+def test_a_value_with_line_breaks_is_quoted_escaped_on_one_line(capsys) -> None:
+    # \x1e and U+2028 are line breaks to str.splitlines (found by the Hypothesis test).
+    for bad in ("pf:\x1e", "pf:1\n2", "pf:\u2028"):
+        assert main(["evaluate", "--world", "world10", "--filter", bad]) == 2
+        err = capsys.readouterr().err
+        assert len(err.splitlines()) == 1 and "is not an integer" in err, repr(err)
+        assert ascii(bad.split(":")[1])[1:-1] in err  # shown as an escape, not obeyed
+
+
 def test_world_names_cannot_point_outside_their_folder() -> None:
     from mepfrnn.errors import MepfrnnError
     from mepfrnn.world import world_from_json
