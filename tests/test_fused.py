@@ -17,7 +17,7 @@ from mepfrnn.ssm import SimConfig
 from mepfrnn.world import World, get_world
 
 SIM = SimConfig(steps=6)
-PARTICLE_KINDS = ["mepfrnn", "mepfrnn-w", "pfrnn"]
+PARTICLE_KINDS = ["mepfrnn", "mepfrnn-w", "mepfrnn-s", "pfrnn"]
 
 
 @pytest.fixture(autouse=True)

@@ -30,10 +30,11 @@ from typing import Literal, NamedTuple
 import torch
 import torch.nn.functional as F
 
+from mepfrnn.geometry import nearest_beacons
 from mepfrnn.models.base import SMALL_BATCH
 from mepfrnn.models.layers import decode_pose, pose_mean
 
-Increment = Literal["constant", "linear", "mlp"]
+Increment = Literal["constant", "linear", "mlp", "sensor"]
 BN_EPS = 1e-5
 BN_MOMENTUM = 0.1
 
@@ -83,8 +84,10 @@ class CellParams(NamedTuple):
     norm_b: torch.Tensor  # (K,) BatchNorm bias (training) or folded shift (eval)
     running_mean: torch.Tensor  # (K,) BatchNorm running mean (training: updated functionally)
     running_var: torch.Tensor  # (K,)
-    increment_1: torch.Tensor | None  # hidden columns of the weight model's first layer
-    increment_2: torch.Tensor | None  # the weight MLP's last layer (mlp form only)
+    # linear/mlp: the hidden columns of the weight model's first layer; sensor: the beacons
+    increment_1: torch.Tensor | None
+    # mlp: the weight MLP's last layer; sensor: [width, height, -1 / (2 sigma^2)]
+    increment_2: torch.Tensor | None
     head_weight: torch.Tensor  # (3, H)
     head_bias: torch.Tensor  # (3,)
 
@@ -143,11 +146,19 @@ def cell_step(
     elif increment == "linear":
         assert p.increment_1 is not None
         logits = log_weights + F.linear(new, p.increment_1).float().squeeze(-1) + weight_in
-    else:
+    elif increment == "mlp":
         assert p.increment_1 is not None and p.increment_2 is not None
         pre = F.linear(new, p.increment_1).float() + weight_in.unsqueeze(1)
         out = F.linear(F.leaky_relu(pre, 0.1), p.increment_2).float()
         logits = log_weights + out.squeeze(-1).square()
+    else:  # "sensor": the range likelihood of each particle's decoded pose (mepfrnn-s)
+        assert p.increment_1 is not None and p.increment_2 is not None
+        # increment_1: the beacons (M, 2); increment_2: [width, height, -1 / (2 sigma^2)]
+        raw_new = F.linear(new, p.head_weight, p.head_bias).float()
+        xy = torch.sigmoid(raw_new[..., :2]) * p.increment_2[:2]  # decode_pose's x, y
+        predicted, _ = nearest_beacons(xy, p.increment_1, weight_in.shape[-1])
+        error = (predicted - weight_in.unsqueeze(1)).square().sum(-1)  # (B, K)
+        logits = log_weights + error * p.increment_2[2]
     # Soft resampling: q = alpha w + (1 - alpha) / K, ancestors by inverse CDF of q.
     log_w = torch.log_softmax(logits, -1)
     q = alpha * log_w.exp() + (1.0 - alpha) / particles

@@ -31,7 +31,6 @@ for all of them and the LogSumExp normalisation cancels it: the weights stay uni
 
 from __future__ import annotations
 
-import contextlib
 import math
 from typing import Any, ClassVar
 
@@ -147,11 +146,12 @@ class MePFRNNS(MePFRNN):
     its weight MLP, plus sigma: 28 768 at the paper's sizes) and the checkpoint do not depend on
     the world. The learned map of PFRNN is not needed: the beacon positions are known, exactly
     as the PF knows them. The gradient reaches the pose head through h(x), so the head learns
-    to decode poses that explain the measurements. Runs the plain cell (``fused = False``) in
-    float32: the fused step has no sensor form yet.
+    to decode poses that explain the measurements. The fused step has the same increment in its
+    "sensor" form (mepfrnn.models.fused.cell_step), tested against this plain one.
     """
 
     kind: ClassVar[str] = "mepfrnn-s"
+    increment_form: ClassVar[Increment] = "sensor"
     Config: ClassVar[type[MePFRNNSConfig]] = MePFRNNSConfig  # type: ignore[assignment]
 
     config: MePFRNNSConfig
@@ -162,12 +162,6 @@ class MePFRNNS(MePFRNN):
         beacons = torch.from_numpy(world.beacon_array).float()
         self.register_buffer("beacons", beacons, persistent=False)
         self.log_sigma = nn.Parameter(torch.tensor(math.log(config.sensor_sigma)))
-        self.fused = False
-
-    def precision_context(self, batch: int | None = None) -> contextlib.AbstractContextManager:
-        """Always float32: the plain cell mixes autocast's bfloat16 products with float32
-        state, which it cannot (the fused step casts them back; it has no sensor form)."""
-        return contextlib.nullcontext()
 
     @property
     def sigma(self) -> torch.Tensor:
@@ -185,7 +179,9 @@ class MePFRNNS(MePFRNN):
         return torch.cat([fused, measurement], -1), ranges  # weight input: (B, T, k)
 
     def increment_weights(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        return None, None
+        """The fused step's sensor form: the beacons, and [width, height, -1 / (2 sigma^2)]."""
+        size = self.beacons.new_tensor([self.head.width, self.head.height])
+        return self.beacons, torch.cat([size, (-0.5 / self.sigma.square()).view(1)])
 
     def weight_increment(self, hidden: torch.Tensor, weight_input: torch.Tensor) -> torch.Tensor:
         predicted, _ = nearest_beacons(self.head(hidden)[..., :2], self.beacons, self.num_beacons)
