@@ -379,3 +379,23 @@ def test_keyboard_shortcuts_step_play_and_drive(chromium: Path, lab: Lab, tmp_pa
         assert wait_for(lambda: s.time == stopped + 2, timeout=10)
         turned = (s.trajectory.states[s.time - 1][2] - heading + np.pi) % (2 * np.pi) - np.pi
         assert turned > 0.2  # 30 degrees to the left, give or take the motion noise
+
+
+def test_a_pf_of_10_or_11_particles_draws_without_gl_errors(
+    chromium: Path, lab: Lab, tmp_path: Path
+) -> None:
+    # Issue 12 saw GL_INVALID_OPERATION in about one run of six with such tiny clouds (the
+    # cloud is re-created at each new size); 15 runs of this sequence showed none since.
+    with open_page(chromium, lab, tmp_path / "profile", 1280, 720) as (page, tab, console):
+        for count in (10, 11, 10, 200, 11):
+            with tab.session.lock:
+                tab.controls.slots["pf"].particles.value = count
+            assert tab.session.slots["pf"].particles == count
+            for _ in range(3):
+                tab.session.step(+1)
+                time.sleep(0.05)
+            time.sleep(0.3)
+        page.wait_for_function("() => /step\\s*16\\s*\\/\\s*100/.test(document.body.innerText)")
+        time.sleep(1.0)
+        errors = [text for _, text in console if "GL_INVALID" in text]
+        assert not errors, errors[:3]
