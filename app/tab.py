@@ -77,16 +77,23 @@ class Tab(SessionListener):
                 self.export = ExportControls(client.gui, client, self.session, self.guarded)
             with tabs.add_tab("Training", viser.Icon.BRAIN):
                 self.training = TrainingPanel(context)
+            self.session.listeners.append(self)
+            client.camera.on_update(self._on_camera)
+            self.guarded(lambda: self.session.set_world(lab.default_world()))
+            self.controls.sync()
+            # The extension panels come after the first drawn step, so the page shows it
+            # sooner (their GUI is about 0.4 s of a first render in software WebGL); each is
+            # then told the world, the slots and the step, as if it had been there.
             for cls in panel_classes():
                 icon = getattr(viser.Icon, cls.icon) if cls.icon else None
                 with tabs.add_tab(cls.title, icon):
                     panel = cls(context)
                     self.guarded(panel.build)
                     self.panels.append(panel)
-            self.session.listeners.append(self)
-            client.camera.on_update(self._on_camera)
-            self.guarded(lambda: self.session.set_world(lab.default_world()))
-            self.controls.sync()
+                if self.session.world is not None:
+                    self._panel_call(panel.on_world, self.session.world)
+                self._panel_call(panel.on_slots)
+            self.session.refresh()  # the step again, now with what the panels draw
             self._notify_bad_worlds()
             self._notify_bad_checkpoints(lab.checkpoints.errors())
 
