@@ -83,14 +83,19 @@ class MePFRNN(ParticleGRU):
             nn.Linear(extra + k, width), nn.LeakyReLU(0.1), nn.Linear(width, 1, bias=False)
         )
 
-    def encode_inputs(
-        self, inputs: torch.Tensor, context: Any
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def cell_input(self, inputs: torch.Tensor) -> torch.Tensor:
+        """The cell input e = [e_u, y] (B, T, 32 + k) from standardised inputs."""
         measurement = inputs[..., 3:]
         motion = F.relu(self.motion_embedding(inputs[..., :3]))
         embedded = F.relu(self.measurement_embedding(measurement))
         fused = F.leaky_relu(self.fuse(torch.cat([motion, embedded], -1)))
-        cell = torch.cat([fused, measurement], -1)
+        return torch.cat([fused, measurement], -1)
+
+    def encode_inputs(
+        self, inputs: torch.Tensor, context: Any
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        measurement = inputs[..., 3:]
+        cell = self.cell_input(inputs)
         if self.weight_sees_hidden:
             # The measurement's share of the first weight layer, for all steps at once.
             first = self.weight_mlp[0]
@@ -171,12 +176,8 @@ class MePFRNNS(MePFRNN):
     def encode_inputs(
         self, inputs: torch.Tensor, context: Any
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        measurement = inputs[..., 3:]
-        motion = F.relu(self.motion_embedding(inputs[..., :3]))
-        embedded = F.relu(self.measurement_embedding(measurement))
-        fused = F.leaky_relu(self.fuse(torch.cat([motion, embedded], -1)))
-        ranges = measurement * self.input_std[3:] + self.input_mean[3:]  # back to world units
-        return torch.cat([fused, measurement], -1), ranges  # weight input: (B, T, k)
+        ranges = inputs[..., 3:] * self.input_std[3:] + self.input_mean[3:]  # world units
+        return self.cell_input(inputs), ranges  # weight input: (B, T, k)
 
     def increment_weights(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """The fused step's sensor form: the beacons, and [width, height, -1 / (2 sigma^2)]."""
