@@ -65,8 +65,8 @@ def likelihood_sigma(num_particles: int) -> float:
     """The range likelihood's sigma for a PF of ``num_particles``: the validation sweep of
     benchmarks/pf_sigma_sweep.py found 0.3 best at 200 and 1 000 particles on every shipped
     world, and at 10 000 the best sigma between 0.1 and 0.3 depending on the world; 0.15 is
-    within 17% of each world's best MSE_c there (0.1 is 42% off on world18, 0.3 3.4x on the
-    labyrinth)."""
+    within 17% of each world's best MSE_c there (0.1 is 42-43% off on world18 and world27, 0.3
+    3.4x on the labyrinth)."""
     if num_particles <= WIDE_UNTIL:
         return WIDE_SIGMA
     sigma = WIDE_SIGMA * (WIDE_UNTIL / num_particles) ** math.log10(2.0)
