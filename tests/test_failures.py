@@ -264,3 +264,21 @@ def test_cli_lists_and_saves_failures(
     assert "already exists" in capsys.readouterr().err
     assert main([*args, "--radius", "5"]) == 2
     assert "twin radius" in capsys.readouterr().err
+
+
+def test_the_command_lists_the_runs_lost_elsewhere(capsys: pytest.CaptureFixture[str]) -> None:
+    from constructed_filters import SHIFT_AFTER, registered
+
+    from mepfrnn.cli import main
+
+    args = ["failures", "--world", "world10", "--filter", "shiftpf:100", "-n", "6"]
+    with registered():
+        assert main([*args, "--steps", "45"]) == 0
+        listed = capsys.readouterr().out
+        assert main([*args, "--steps", "45", "--max-lost", "0"]) == 0
+        counted = capsys.readouterr().out
+    assert "lost elsewhere, replayed alone" in listed
+    rows = [line.split() for line in listed.splitlines() if line.startswith("   ")]
+    starts = [int(row[-1]) for row in rows if row[-1].isdigit()]
+    assert starts and all(start > SHIFT_AFTER for start in starts), listed  # the shift's step
+    assert "replayed alone" not in counted and "lost elsewhere 6" in counted

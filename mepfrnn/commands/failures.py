@@ -53,11 +53,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--no-verify", action="store_true", help="skip replaying each candidate alone"
     )
+    parser.add_argument(
+        "--max-lost",
+        type=int,
+        default=DEFAULT_MAX_LOST,
+        help="runs lost elsewhere replayed alone and listed (default "
+        f"{DEFAULT_MAX_LOST}; 0: only counted)",
+    )
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("-o", "--output", type=Path, help="write the search as JSON")
     parser.add_argument("--force", action="store_true", help="replace an existing --output")
     parser.add_argument("--progress", action="store_true", help="draw the bar even when piped")
     parser.set_defaults(func=run)
+
+
+#: Lost runs the command replays alone and lists by default (the Failures tab's cap too).
+DEFAULT_MAX_LOST = 40
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
             sim=sim,
             rule=rule,
             verify=not args.no_verify,
+            max_lost=0 if args.no_verify else args.max_lost,
             progress=lambda done, _: bar.update(done),
         )
     print_search(search, time.perf_counter() - began)
@@ -114,4 +126,10 @@ def print_search(search: FailureSearch, seconds: float) -> None:
             f"  {f.index:>5}  {f.final_error:6.2f}  {f.commit_step:>6}  {f.twin_gap:6.3f}  "
             f"{f.twin} ({f.twin_kind})"
         )
+    if search.lost_runs:
+        print(f"  lost elsewhere, replayed alone: {'index':>5}  {'error':>8}  lost from step")
+    for run in search.lost_runs:
+        error = "diverged" if run.final_error is None else f"{run.final_error:8.2f}"
+        start = "never localized" if run.lost_step == 0 else str(run.lost_step + 1)
+        print(f"  {'':30}  {run.index:>5}  {error:>8}  {start}")
     print(f"time {seconds:.2f} s")
