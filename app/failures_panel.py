@@ -130,7 +130,7 @@ def shown_step(run: Failure | LostRun) -> int:
     shows the pose after t steps: hence the + 1."""
     if isinstance(run, Failure):
         return run.commit_step + 1
-    return run.lost_step + 1 if run.lost_step > 0 else run.steps
+    return run.lost_from or run.steps
 
 
 def _error_text(error: float | None) -> str:
@@ -140,7 +140,7 @@ def _error_text(error: float | None) -> str:
 def lost_label(run: LostRun) -> str:
     """A lost run's button text: trajectory index, final error and the step from which the
     error stayed large (seeds in the hint)."""
-    when = f"lost from step {run.lost_step + 1}" if run.lost_step > 0 else "never localized"
+    when = "never localized" if run.lost_from is None else f"lost from step {run.lost_from}"
     return f"#{run.index} · lost elsewhere · {_error_text(run.final_error)} · {when}"
 
 
@@ -370,8 +370,8 @@ class FailuresPanel(Panel):
         else:
             title = "Lost run loaded"
             what = f"lost elsewhere, {_error_text(run.final_error)} at the end"
-            if run.lost_step > 0:
-                what += f", error large from step {run.lost_step + 1}"
+            if run.lost_from is not None:
+                what += f", error large from step {run.lost_from}"
         self.ctx.notify(
             title,
             f"{job.label}, trajectory #{run.index}: {what} (step {shown_step(run)} shown).",
@@ -505,7 +505,7 @@ class FailuresPanel(Panel):
             for run in search.lost_runs[:MAX_LISTED]:
                 hint = (
                     f"trajectory {run.index} of batch seed {run.batch_seed}: error above "
-                    f"{threshold:g} from step {run.lost_step + 1} to the end, "
+                    f"{threshold:g} from step {run.lost_from or 1} to the end, "
                     f"{_error_text(run.final_error)} at the end, near no twin; filter seed "
                     f"{run.filter_seed}; opens at step {shown_step(run)}"
                 )

@@ -117,6 +117,12 @@ class LostRun(FoundRun):
         "within it)",
     )
 
+    @property
+    def lost_from(self) -> int | None:
+        """The viewer's step (1..T) from which the error stayed large; None when the filter
+        was never near the truth ("never localized")."""
+        return self.lost_step + 1 if self.lost_step > 0 else None
+
 
 class FailureSearch(BaseModel):
     """The result of one search: settings, counts and the failures found."""

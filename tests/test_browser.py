@@ -232,12 +232,13 @@ def test_phase_stepping_in_the_page(chromium: Path, lab: Lab, tmp_path: Path) ->
         assert "particles per weight" in text
         choose(page, "PF resampling", "systematic")
         assert wait_for(lambda: tab.session.slots["pf"].resampling == "systematic", timeout=10)
+
         # The slot changes first, the filter is rebuilt for it right after.
-        track = lambda: tab.session.tracks.get("pf")  # noqa: E731
-        assert wait_for(
-            lambda: track() is not None and track().filter.config.resampling == "systematic",
-            timeout=10,
-        )
+        def rebuilt() -> bool:
+            track = tab.session.tracks.get("pf")
+            return track is not None and track.filter.config.resampling == "systematic"
+
+        assert wait_for(rebuilt, timeout=10)
         close_notifications(page)
         OUTPUT.mkdir(exist_ok=True)
         page.screenshot(path=str(OUTPUT / "phases.png"))

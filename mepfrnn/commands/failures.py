@@ -130,6 +130,6 @@ def print_search(search: FailureSearch, seconds: float) -> None:
         print(f"  lost elsewhere, replayed alone: {'index':>5}  {'error':>8}  lost from step")
     for run in search.lost_runs:
         error = "diverged" if run.final_error is None else f"{run.final_error:8.2f}"
-        start = "never localized" if run.lost_step == 0 else str(run.lost_step + 1)
+        start = "never localized" if run.lost_from is None else str(run.lost_from)
         print(f"  {'':30}  {run.index:>5}  {error:>8}  {start}")
     print(f"time {seconds:.2f} s")
