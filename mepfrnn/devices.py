@@ -3,6 +3,10 @@ or MPS; anything else (``meta``, ``xla``, a typo) is refused in one line before 
 
 from __future__ import annotations
 
+import os
+import platform
+from pathlib import Path
+
 import torch
 
 from mepfrnn.errors import MepfrnnError
@@ -25,3 +29,18 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "mps" and not torch.backends.mps.is_available():
         raise MepfrnnError(f"device '{name}' is not available")
     return device
+
+
+def machine_name() -> str:
+    """The CPU model and core count, e.g. 'AMD EPYC, 2 cores', written beside each epoch of a
+    training run: CPU-minute budgets resumed on another machine buy different amounts of work,
+    and the log says which minutes ran where."""
+    name = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text(errors="replace").splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name or platform.processor() or platform.machine()}, {os.cpu_count()} cores"

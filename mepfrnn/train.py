@@ -47,7 +47,7 @@ from mepfrnn.checkpoint import (
     save_checkpoint,
 )
 from mepfrnn.data import load_or_simulate
-from mepfrnn.devices import resolve_device
+from mepfrnn.devices import machine_name, resolve_device
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.memory import check_fits
 from mepfrnn.metrics import LOSSES, fse, mse_c
@@ -177,6 +177,8 @@ class EpochMetrics(BaseModel):
     cpu_seconds: float | None = None  # process CPU time of the run (all invocations)
     warmup_seconds: float | None = None  # first step's extra time in this invocation (compile)
     sequence_steps: int | None = None  # trajectory steps trained on (curriculum)
+    matmul_precision: Precision | None = None  # what the matmuls really ran in (bfloat16_pays)
+    machine: str | None = None  # where this epoch ran (devices.machine_name)
 
 
 def read_metrics(path: Path) -> list[EpochMetrics]:
@@ -651,6 +653,7 @@ def _train_locked(
     model = build_model(kind, world, config)  # before touching files: a bad config fails here
     model.precision = config.precision
     commit = git_commit()
+    machine = machine_name()
     if state is None:
         clear_run(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -741,6 +744,8 @@ def _train_locked(
             cpu_seconds=round(clock.cpu(), 3),
             warmup_seconds=_warmup(step_times) if first_epoch else None,
             sequence_steps=done.sequence_steps,
+            matmul_precision=model.matmul_precision(config.batch_size),
+            machine=machine,
         )
         first_epoch = False
         with metrics_path.open("a") as handle:

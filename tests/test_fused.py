@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from mepfrnn.metrics import LOSSES
-from mepfrnn.models import build_model, fused
+from mepfrnn.models import base, build_model, fused
 from mepfrnn.models.fused import compile_enabled, counter_normal, counter_uniform
 from mepfrnn.models.particle import ParticleGRU
 from mepfrnn.simulate import simulate
@@ -146,7 +146,10 @@ def test_counter_noise_is_standard_and_the_same_compiled_or_not() -> None:
     torch.testing.assert_close(compiled, normal, atol=1e-5, rtol=1e-5)
 
 
-def test_bfloat16_keeps_float32_state_and_stays_close(world: World) -> None:
+def test_bfloat16_keeps_float32_state_and_stays_close(
+    world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(base, "bfloat16_pays", lambda device_type: True)  # even where emulated
     fused, _ = pair("mepfrnn-w", world)
     data = simulate(world, 12, SIM, seed=3)  # above SMALL_BATCH: autocast applies
     with torch.no_grad():
@@ -164,6 +167,25 @@ def test_bfloat16_keeps_float32_state_and_stays_close(world: World) -> None:
     # bfloat16 has 8 mantissa bits: close, not equal, in world units on a 10x10 map
     assert float((half.estimates - reference.estimates)[..., :2].abs().max()) < 0.5
     assert not torch.equal(half.estimates, reference.estimates)
+
+
+def test_emulated_bfloat16_runs_float32_matmuls(
+    world: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Where the CPU lacks native bfloat16 (no AMX, no AVX-512 BF16), a model trained in
+    bfloat16 runs float32 matmuls: the very same numbers as a float32 model."""
+    monkeypatch.setattr(base, "bfloat16_pays", lambda device_type: False)
+    fused, _ = pair("mepfrnn", world)
+    data = simulate(world, 12, SIM, seed=3)
+    with torch.no_grad():
+        reference = seeded(fused, 1).eval()(data.motions, data.measurements).estimates
+        fused.precision = "bfloat16"
+        assert fused.matmul_precision(12) == "float32"
+        emulated = seeded(fused, 1)(data.motions, data.measurements).estimates
+    torch.testing.assert_close(emulated, reference, atol=0, rtol=0)
+    monkeypatch.setattr(base, "bfloat16_pays", lambda device_type: True)
+    assert fused.matmul_precision(12) == "bfloat16"
+    assert fused.matmul_precision(2) == "float32"  # the lab's small batches never autocast
 
 
 def test_soft_resampling_reweights_each_ancestor_by_w_over_q(world: World) -> None:

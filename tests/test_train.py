@@ -23,6 +23,7 @@ import mepfrnn.models as models
 from mepfrnn.checkpoint import MANIFEST_NAME, load_checkpoint, read_manifest
 from mepfrnn.cli import main
 from mepfrnn.commands.train import load_recipe, make_config, merge
+from mepfrnn.devices import machine_name
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.ssm import SimConfig
 from mepfrnn.train import LAST_NAME, METRICS_NAME, TrainConfig, has_run, read_run, train
@@ -474,6 +475,9 @@ def test_cpu_budget_spans_resumes_and_is_recorded(tmp_path: Path, tiny_kinds) ->
     assert info.cpu_seconds is not None and info.cpu_seconds >= 0.02 * 60
     lines = metrics(out)
     assert all(line["cpu_seconds"] is not None for line in lines)
+    # each epoch says where it ran and what its matmuls really ran in (bfloat16_pays)
+    assert all(line["machine"] == machine_name() for line in lines)
+    assert {line["matmul_precision"] for line in lines} <= {"float32", "bfloat16"}
     assert lines[0]["warmup_seconds"] is not None or len(lines) == 1
     # Resuming a spent budget trains nothing more and says so.
     again = train(tiny.tiny_world(), "tiny", cfg, out, resume=True)

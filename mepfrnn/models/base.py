@@ -27,6 +27,17 @@ Precision = Literal["float32", "bfloat16"]
 SMALL_BATCH = 8  # up to this many trajectories: no autocast and no compiled step
 
 
+def bfloat16_pays(device_type: str) -> bool:
+    """Whether bfloat16 matmuls are native on ``device_type``: a GPU, or a CPU with AMX or
+    AVX-512 BF16. Elsewhere oneDNN emulates them: on a 2-core AVX2 AMD EPYC, a (4500 x 64) @
+    (64 x 128) product ran at 1.6 GFLOP/s in bfloat16 against 41 in float32 (one thread), and a
+    mePFRNN training step took 18.8 s instead of 2.8 (``benchmarks/bench_models.py``). There a
+    model or recipe asking for bfloat16 runs float32 matmuls, which are more precise."""
+    if device_type != "cpu":
+        return True
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+
+
 class ModelConfig(BaseModel):
     """Base of every model's pydantic config (each model subclasses it with its sizes)."""
 
@@ -66,10 +77,21 @@ class NeuralModel(nn.Module, ABC):
     def precision_context(self, batch: int | None = None) -> contextlib.AbstractContextManager:
         """Autocast to bfloat16 matmuls when ``precision`` asks for it, else nothing. A small
         ``batch`` (at most ``SMALL_BATCH`` trajectories, the lab's stream) runs in float32:
-        there autocast's casts cost more than its matmuls save."""
-        if self.precision == "bfloat16" and (batch is None or batch > SMALL_BATCH):
+        there autocast's casts cost more than its matmuls save; so does every batch where
+        bfloat16 is emulated (:func:`bfloat16_pays`)."""
+        if self.matmul_precision(batch) == "bfloat16":
             return torch.autocast(self.input_mean.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
+
+    def matmul_precision(self, batch: int | None = None) -> Precision:
+        """The precision the matmuls of a ``batch`` really run in (see ``precision_context``)."""
+        if (
+            self.precision == "bfloat16"
+            and (batch is None or batch > SMALL_BATCH)
+            and bfloat16_pays(self.input_mean.device.type)
+        ):
+            return "bfloat16"
+        return "float32"
 
     @property
     @abstractmethod
