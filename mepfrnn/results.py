@@ -174,7 +174,20 @@ class CheckpointSummary(BaseModel):
     best_epoch: int
     epochs_run: int | None = Field(description="lines in metrics.jsonl; None without a log")
     train_seconds: float | None = Field(description="elapsed training time of the last epoch")
-    minutes_budget: float | None
+    minutes_budget: float | None = Field(
+        description="wall-clock limit of one invocation (--minutes), not a budget: kept for "
+        "older result files; the budget is cpu_budget_minutes"
+    )
+    cpu_minutes: float | None = Field(
+        None, description="process CPU-minutes of the run at its last logged epoch"
+    )
+    cpu_budget_minutes: float | None = Field(
+        None, description="the run's CPU budget (budget_minutes), over all resumes"
+    )
+    threads: int | None = Field(None, description="torch threads it trained on (None: default)")
+    machines: list[str] = Field(
+        default_factory=list, description="the machines its epochs ran on, in order"
+    )
     train_size: int
     val_size: int
     val_mse_c: float
@@ -250,15 +263,23 @@ def shipped_checkpoint(root: Path, world: World, kind: str) -> Path | None:
 def summarize_checkpoint(path: Path) -> CheckpointSummary:
     """Training summary of the checkpoint in ``path`` (its manifest, metrics log, file size)."""
     manifest = read_manifest(path)
-    epochs_run, seconds = _metrics_log(path / "metrics.jsonl")
+    lines = read_metrics(path / "metrics.jsonl") if (path / "metrics.jsonl").is_file() else None
+    last = lines[-1] if lines else None
     minutes = manifest.train_config.get("minutes")
+    budget = manifest.train_config.get("budget_minutes")
+    threads = manifest.train_config.get("threads")
+    cpu = last.cpu_seconds if last else None
     return CheckpointSummary(
         kind=manifest.kind,
         path=str(path),
         best_epoch=manifest.best.epoch,
-        epochs_run=epochs_run,
-        train_seconds=seconds,
+        epochs_run=None if lines is None else len(lines),
+        train_seconds=last.seconds if last else None,
         minutes_budget=float(minutes) if isinstance(minutes, int | float) else None,
+        cpu_minutes=None if cpu is None else cpu / 60.0,
+        cpu_budget_minutes=float(budget) if isinstance(budget, int | float) else None,
+        threads=threads if isinstance(threads, int) else None,
+        machines=list(dict.fromkeys(line.machine for line in lines or [] if line.machine)),
         train_size=manifest.data.train,
         val_size=manifest.data.val,
         val_mse_c=manifest.best.val_mse_c,
@@ -268,14 +289,6 @@ def summarize_checkpoint(path: Path) -> CheckpointSummary:
         git_commit=manifest.git_commit,
         created=manifest.created,
     )
-
-
-def _metrics_log(path: Path) -> tuple[int | None, float | None]:
-    """(epochs logged, elapsed seconds of the last one) from a metrics.jsonl; None if absent."""
-    if not path.is_file():
-        return None, None
-    lines = read_metrics(path)
-    return len(lines), (lines[-1].seconds if lines else None)
 
 
 def _load_average() -> float | None:

@@ -30,6 +30,7 @@ from mepfrnn.results import (
     NEAR_FACTOR,
     PAPER_NOTE,
     WIDE_MARGIN,
+    CheckpointSummary,
     GoalCheck,
     Log,
     ResultsConfig,
@@ -199,20 +200,31 @@ def table2_markdown(results: WorldResults) -> str:
     return markdown_table(header, lines)
 
 
+def training_time(c: CheckpointSummary) -> str:
+    """'57.6 of 60 CPU-min, 1 thread' (or the wall minutes of an older run without a CPU
+    log); a run whose epochs ran on several machines says on how many."""
+    if c.cpu_minutes is None:
+        return "-" if c.train_seconds is None else f"{c.train_seconds / 60:.1f} wall-min"
+    spent = f"{c.cpu_minutes:.1f}"
+    if c.cpu_budget_minutes is not None:
+        spent += f" of {c.cpu_budget_minutes:g}"
+    threads = "default threads" if c.threads is None else f"{c.threads} thread"
+    threads += "" if c.threads == 1 else "s"
+    where = f", {len(c.machines)} machines" if len(c.machines) > 1 else ""
+    return f"{spent} CPU-min, {threads}{where}"
+
+
 def checkpoints_markdown(results: WorldResults) -> str:
     """How each shipped checkpoint of the world was trained."""
     lines = []
     for c in results.checkpoints:
-        minutes = "-" if c.train_seconds is None else f"{c.train_seconds / 60:.1f}"
-        budget = "-" if c.minutes_budget is None else f"{c.minutes_budget:g}"
         epochs = "-" if c.epochs_run is None else str(c.epochs_run)
         lines.append(
             [
                 f"`{c.path}`",
                 str(c.best_epoch),
                 epochs,
-                minutes,
-                budget,
+                training_time(c),
                 f"{_int(c.train_size)} / {_int(c.val_size)}",
                 _num(c.val_mse_c),
                 c.dtype,
@@ -223,8 +235,7 @@ def checkpoints_markdown(results: WorldResults) -> str:
         "Checkpoint",
         "Best epoch",
         "Epochs run",
-        "Training (min)",
-        "Budget (min)",
+        "Training: CPU-min of budget, threads",
         "Train / val trajectories",
         "Val MSE_c (manifest)",
         "Stored as",

@@ -11,7 +11,7 @@ from __future__ import annotations
 import io
 import math
 import subprocess
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -96,6 +96,21 @@ def close_notifications(page) -> None:  # type: ignore[no-untyped-def]
 def text_box(page, label: str):  # type: ignore[no-untyped-def]
     """The input in the same GUI row as a viser label."""
     return page.locator(f"xpath=//label[normalize-space()='{label}']/../../..//input").first
+
+
+def type_text(  # type: ignore[no-untyped-def]
+    page, label: str, value: str, reached: Callable[[], object], box=None, tries: int = 3
+) -> None:
+    """Type ``value`` into the field ``label`` (or ``box``) and press Enter as a user does,
+    until the server has it (``reached()``): on a loaded machine a keystroke can land before
+    the field is wired up, and a user would simply type it again. Fails after ``tries``."""
+    field = box if box is not None else text_box(page, label)
+    for _ in range(tries):
+        field.fill(value)
+        field.press("Enter")
+        if wait_for(reached, timeout=10):
+            return
+    raise AssertionError(f"the server never got {value!r} for {label!r} in {tries} tries")
 
 
 def choose(page, label: str, option: str) -> None:  # type: ignore[no-untyped-def]

@@ -17,7 +17,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from browser_support import OUTPUT, canvas_point, choose, close_notifications, open_page, text_box
+from browser_support import (
+    OUTPUT,
+    canvas_point,
+    choose,
+    close_notifications,
+    open_page,
+    type_text,
+)
 from constructed_filters import SHIFT_AFTER, registered
 from lab_client import running_lab, wait_for
 from PIL import Image
@@ -77,12 +84,8 @@ def run_search(page, tab: Tab, label: str, count: int, seed: int) -> FailuresPan
     page.get_by_role("tab", name="Failures").click()
     choose(page, "Filter", label)
     assert wait_for(lambda: panel.filter.value == label, timeout=10)
-    for field, value in (("Trajectories", count), ("Search seed", seed)):
-        box = text_box(page, field)
-        box.fill(str(value))
-        box.press("Enter")
-    assert wait_for(lambda: panel.count.value == str(count), timeout=10)
-    assert wait_for(lambda: panel.seed.value == str(seed), timeout=10)
+    type_text(page, "Trajectories", str(count), lambda: panel.count.value == str(count))
+    type_text(page, "Search seed", str(seed), lambda: panel.seed.value == str(seed))
     page.get_by_role("button", name="Run search").click()
     assert wait_for(lambda: panel.job is not None, timeout=10)
     job = panel.job

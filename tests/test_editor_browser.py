@@ -21,7 +21,7 @@ from browser_support import (
     close_notifications,
     drawn_fraction,
     open_page,
-    text_box,
+    type_text,
 )
 from lab_client import wait_for
 
@@ -53,11 +53,9 @@ def test_draw_a_symmetric_world_save_it_and_use_it(
 
         # A new 6x6 grid, the D4 tool.
         page.get_by_role("tab", name="Editor").click()
-        for label in ("Width", "Height"):
-            field = page.get_by_label(label, exact=True).first
-            field.fill("6")
-            field.press("Enter")
-        assert wait_for(lambda: panel.width.value == 6 and panel.height.value == 6)
+        for label, field in (("Width", panel.width), ("Height", panel.height)):
+            box = page.get_by_label(label, exact=True).first
+            type_text(page, label, "6", lambda field=field: field.value == 6, box)
         page.get_by_role("button", name="New empty grid").click()
         assert wait_for(lambda: (panel.draft.width, panel.draft.height) == (6, 6))
         choose(page, "Symmetric tool", "D4")
@@ -84,10 +82,7 @@ def test_draw_a_symmetric_world_save_it_and_use_it(
         assert "valid world" in page.inner_text("body")
 
         # Name it and save it.
-        name = text_box(page, "World name")
-        name.fill("browser-ring")
-        name.press("Enter")
-        assert wait_for(lambda: panel.draft.name == "browser-ring")
+        type_text(page, "World name", "browser-ring", lambda: panel.draft.name == "browser-ring")
         page.get_by_role("button", name="Save").click()
         saved = lab.worlds.directory / "browser-ring.json"
         assert wait_for(saved.is_file, timeout=10), tab.notices[-3:]

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import REPO
 
 from mepfrnn.cli import main
 from mepfrnn.errors import MepfrnnError
@@ -227,3 +228,28 @@ def test_a_broken_checkpoint_fails_before_anything_is_written(tmp_path: Path) ->
     with pytest.raises(MepfrnnError, match="corrupt checkpoint manifest"):
         generate(["world10"], config, tmp_path / "docs", plot=False)
     assert not (tmp_path / "docs").exists() and not (tmp_path / "d").exists()
+
+
+def test_checkpoint_table_shows_cpu_minutes_of_the_budget_and_machines(tmp_path: Path) -> None:
+    """The checkpoint table reports the CPU time spent of the run's CPU budget and its thread
+    count (not one invocation's wall-clock --minutes), and how many machines its epochs saw."""
+    import json
+    import shutil
+
+    from mepfrnn.results import summarize_checkpoint
+    from mepfrnn.results_doc import training_time
+
+    run = tmp_path / "mepfrnn"
+    shutil.copytree(REPO / "checkpoints" / "equal-budget" / "world10" / "mepfrnn", run)
+    manifest = json.loads((run / "manifest.json").read_text())
+    config = manifest["train_config"]
+    budget, threads = config["budget_minutes"], config["threads"]
+    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    lines[-2]["machine"], lines[-1]["machine"] = "CPU A, 2 cores", "CPU B, 2 cores"
+    lines[-1]["cpu_seconds"] = 3456.0
+    (run / "metrics.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    summary = summarize_checkpoint(run)
+    assert summary.cpu_minutes == pytest.approx(57.6)
+    assert summary.cpu_budget_minutes == budget == 60 and summary.threads == threads == 1
+    assert summary.machines == ["CPU A, 2 cores", "CPU B, 2 cores"]
+    assert training_time(summary) == "57.6 of 60 CPU-min, 1 thread, 2 machines"
