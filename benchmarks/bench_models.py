@@ -22,8 +22,10 @@ from collections.abc import Callable
 
 import torch
 
+from mepfrnn.devices import machine_name
 from mepfrnn.metrics import LOSSES
 from mepfrnn.models import MODEL_CLASSES, NeuralModel, build_model
+from mepfrnn.models.base import bfloat16_pays
 from mepfrnn.models.particle import ParticleGRU
 from mepfrnn.simulate import Trajectories, simulate
 from mepfrnn.ssm import SimConfig
@@ -101,6 +103,11 @@ def main() -> None:
         f"{args.steps} steps, torch {torch.__version__}, {torch.get_num_threads()} threads, "
         f"best of {args.repeats}"
     )
+    print(f"machine: {machine_name()}")
+    implementations = dict(IMPLEMENTATIONS)
+    if not bfloat16_pays("cpu"):
+        del implementations["fused-bf16"]
+        print("fused-bf16 skipped: this CPU emulates bfloat16 matmuls (no AMX, no AVX-512 BF16)")
     print(
         f"{'model':<12} {'impl':<11} {'params':>9} {'compile s':>9} {'train s/step':>12} "
         f"{'ms/step b1':>10} {'ms/step b' + str(args.batch):>12} {'stream b1':>9}"
@@ -108,7 +115,7 @@ def main() -> None:
     for kind in args.models:
         base = build_model(kind, world, sim)
         base.set_normalization(inputs.mean(0), inputs.std(0))
-        impls = IMPLEMENTATIONS if isinstance(base, ParticleGRU) else {"plain": (False, "float32")}
+        impls = implementations if isinstance(base, ParticleGRU) else {"plain": (False, "float32")}
         models: dict[str, NeuralModel] = {}
         compile_seconds: dict[str, float] = {}
         for name, (fused, precision) in impls.items():
