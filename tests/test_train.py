@@ -587,3 +587,18 @@ def test_a_model_too_big_for_memory_is_refused_before_allocating(
     assert code == 2 and len(err) == 1
     assert "-parameter tiny needs about" in err[0] and "smaller world or model" in err[0]
     assert not out.exists()
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_cli_says_when_bfloat16_is_emulated(
+    tmp_path: Path, tiny_kinds, capsys, monkeypatch: pytest.MonkeyPatch, native: bool
+) -> None:
+    """Asked for bfloat16 on a CPU that emulates it, training says its matmuls run float32
+    (and its log records that); on a CPU that has it, it says nothing."""
+    import mepfrnn.commands.train as command
+
+    monkeypatch.setattr(command, "bfloat16_pays", lambda device_type: native)
+    out = tmp_path / "run"
+    assert main(cli_args(tmp_path, out, "--epochs", "1", "--precision", "bfloat16")) == 0
+    said = "this CPU emulates it" in capsys.readouterr().out
+    assert said is not native

@@ -28,10 +28,12 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from mepfrnn.checkpoint import CHECKPOINTS_DIR, model_class
 from mepfrnn.errors import MepfrnnError, describe_validation_error
+from mepfrnn.models.base import bfloat16_pays
 from mepfrnn.paths import shipped
 from mepfrnn.progress import Bars
 from mepfrnn.ssm import SimConfig
@@ -320,6 +322,13 @@ def print_epoch(line: EpochMetrics, total: int) -> None:
 def run_job(job: Job, stop: threading.Event, quiet: bool, force: bool) -> TrainResult:
     action = "resuming" if job.resume else "training"
     print(f"{action} {job.kind} on {job.world.name} into {job.out}", flush=True)
+    device_type = torch.device(job.config.device).type
+    if job.config.precision == "bfloat16" and not bfloat16_pays(device_type):
+        print(
+            "bfloat16 asked for, but this CPU emulates it (no AMX, no AVX-512 BF16): the "
+            "matmuls run in float32",
+            flush=True,
+        )
     # One bar per epoch, on a terminal (numbered within this invocation: a resumed run's
     # epoch count comes with the per-epoch lines).
     bars = Bars(lambda n: f"{job.kind} epoch {n}")
