@@ -391,9 +391,9 @@ def test_keyboard_shortcuts_step_play_and_drive(chromium: Path, lab: Lab, tmp_pa
     strict=False,
     reason="known, not fixed (issue 12): on the 2-core AVX2 AMD EPYC of 2026-12-21 this "
     "sequence logged GL_INVALID_OPERATION (glDrawElementsInstanced: vertex shader input type "
-    "does not match the bound attribute) in about 1 run of 3 under pytest, always after the "
-    "200 -> 11 re-creation, with unique node names too; not in 17 runs of a stand-alone probe. "
-    "The draw call is viser's client's (InstancedMesh2); the Intel machine showed it in 0 of 15",
+    "does not match the bound attribute) after the 200 -> 11 change in about 1 run of 3; "
+    "resizing the cloud in place instead made it 6 of 7, a fresh node name per cloud 1 of 7. "
+    "The draw call is viser's client's (InstancedMesh2); the Intel machine showed 0 of 15",
 )
 def test_a_pf_of_10_or_11_particles_draws_without_gl_errors(
     chromium: Path, lab: Lab, tmp_path: Path
