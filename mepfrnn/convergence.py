@@ -3,8 +3,9 @@ reader sees whether a model had stopped improving when its budget ran out.
 
 ``write_convergence`` reads ``<root>/<world>/<model>/metrics.jsonl`` for every model kind and
 writes ``<out>/<world>-convergence.png`` and the data beside it, ``<world>-convergence.csv``
-(model, epoch, cpu_minutes, val_mse_c, best_val_mse_c). Runs logged before CPU time was recorded
-fall back to wall-clock seconds.
+(model, epoch, cpu_minutes, val_mse_c, best_val_mse_c, machine). Runs logged before CPU time was
+recorded fall back to wall-clock seconds. A CPU-minute buys different work on different
+machines, so the data says where each epoch ran (empty where the log predates that field).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ class Curve:
     cpu_minutes: list[float]
     val_mse_c: list[float]
     best_val_mse_c: list[float]
+    machines: list[str]  # where each epoch ran ("" where the log does not say)
 
 
 def curve(label: str, kind: str, lines: list[EpochMetrics]) -> Curve:
@@ -43,6 +45,7 @@ def curve(label: str, kind: str, lines: list[EpochMetrics]) -> Curve:
         minutes,
         [float(line.val_mse_c or 0.0) for line in kept],
         [float(line.best_val_mse_c or line.val_mse_c or 0.0) for line in kept],
+        [line.machine or "" for line in kept],
     )
 
 
@@ -59,10 +62,12 @@ def world_curves(root: Path, world: str) -> list[Curve]:
 def curves_csv(curves: list[Curve]) -> str:
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(["model", "epoch", "cpu_minutes", "val_mse_c", "best_val_mse_c"])
+    writer.writerow(["model", "epoch", "cpu_minutes", "val_mse_c", "best_val_mse_c", "machine"])
     for c in curves:
-        for row in zip(c.epochs, c.cpu_minutes, c.val_mse_c, c.best_val_mse_c, strict=True):
-            writer.writerow([c.label, row[0], f"{row[1]:.3f}", f"{row[2]:.5g}", f"{row[3]:.5g}"])
+        rows = zip(c.epochs, c.cpu_minutes, c.val_mse_c, c.best_val_mse_c, c.machines, strict=True)
+        for epoch, minutes, val, best, machine in rows:
+            numbers = [f"{minutes:.3f}", f"{val:.5g}", f"{best:.5g}"]
+            writer.writerow([c.label, epoch, *numbers, machine])
     return out.getvalue()
 
 
