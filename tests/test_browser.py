@@ -392,8 +392,10 @@ def test_keyboard_shortcuts_step_play_and_drive(chromium: Path, lab: Lab, tmp_pa
     reason="known, not fixed (issue 12): on the 2-core AVX2 AMD EPYC of 2026-12-21 this "
     "sequence logged GL_INVALID_OPERATION (glDrawElementsInstanced: vertex shader input type "
     "does not match the bound attribute) after the 200 -> 11 change in about 1 run of 3; "
-    "resizing the cloud in place instead made it 6 of 7, a fresh node name per cloud 1 of 7. "
-    "The draw call is viser's client's (InstancedMesh2); the Intel machine showed 0 of 15",
+    "resizing the cloud in place instead made it 6 of 7, a fresh node name per cloud 1 of 7, "
+    "a constant 256 instances (the unused ones at scale 0) 6 of 7: it follows changes in how "
+    "many instances are drawn, which suggests the per-instance culling of viser's client "
+    "(InstancedMesh2). The Intel machine showed 0 of 15",
 )
 def test_a_pf_of_10_or_11_particles_draws_without_gl_errors(
     chromium: Path, lab: Lab, tmp_path: Path
