@@ -166,6 +166,9 @@ def paper_figures(world: str, key: str) -> PaperFigures:
 # --- results -------------------------------------------------------------------------------
 
 
+NOT_RECORDED = "not recorded"
+
+
 class CheckpointSummary(BaseModel):
     """How a shipped checkpoint was trained (manifest and metrics log)."""
 
@@ -186,7 +189,9 @@ class CheckpointSummary(BaseModel):
     )
     threads: int | None = Field(None, description="torch threads it trained on (None: default)")
     machines: list[str] = Field(
-        default_factory=list, description="the machines its epochs ran on, in order"
+        default_factory=list,
+        description=f"the machines its epochs ran on, in order ('{NOT_RECORDED}' for epochs "
+        "logged before the field existed)",
     )
     train_size: int
     val_size: int
@@ -279,7 +284,7 @@ def summarize_checkpoint(path: Path) -> CheckpointSummary:
         cpu_minutes=None if cpu is None else cpu / 60.0,
         cpu_budget_minutes=float(budget) if isinstance(budget, int | float) else None,
         threads=threads if isinstance(threads, int) else None,
-        machines=list(dict.fromkeys(line.machine for line in lines or [] if line.machine)),
+        machines=list(dict.fromkeys(line.machine or NOT_RECORDED for line in lines or [])),
         train_size=manifest.data.train,
         val_size=manifest.data.val,
         val_mse_c=manifest.best.val_mse_c,

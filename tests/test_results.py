@@ -251,5 +251,5 @@ def test_checkpoint_table_shows_cpu_minutes_of_the_budget_and_machines(tmp_path:
     summary = summarize_checkpoint(run)
     assert summary.cpu_minutes == pytest.approx(57.6)
     assert summary.cpu_budget_minutes == budget == 60 and summary.threads == threads == 1
-    assert summary.machines == ["CPU A, 2 cores", "CPU B, 2 cores"]
-    assert training_time(summary) == "57.6 of 60 CPU-min, 1 thread, 2 machines"
+    assert summary.machines == ["not recorded", "CPU A, 2 cores", "CPU B, 2 cores"]
+    assert training_time(summary) == "57.6 of 60 CPU-min, 1 thread, 3 machines"
