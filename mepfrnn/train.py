@@ -59,6 +59,12 @@ from mepfrnn.world import World, world_from_json
 
 METRICS_NAME = "metrics.jsonl"
 LOCK_NAME = ".lock"  # held by the run writing the folder (filelock: released even on a kill)
+
+
+class RunBusy(MepfrnnError):
+    """The run folder is locked by another training process."""
+
+
 LAST_NAME = "last.pt"
 RUN_FILES = (MANIFEST_NAME, WEIGHTS_NAME, LAST_NAME, METRICS_NAME)
 LAST_FORMAT = 1
@@ -617,7 +623,7 @@ def train(
     try:
         lock.acquire(timeout=0)
     except Timeout:
-        raise MepfrnnError(
+        raise RunBusy(
             f"{out_dir} is being written by another training run; wait for it or pick another --out"
         ) from None
     try:

@@ -3,7 +3,8 @@
 # at most MINUTES wall-clock minutes (its CPU budget, budget_minutes, is the real limit), so all
 # models advance together and an interrupted session loses at most one pass of one run.
 # Usage: bash scripts/train-equal-budget.sh [PASSES=6] [MINUTES=10] [WORLD...]
-# (one queue per core, e.g. `nohup bash scripts/train-equal-budget.sh 6 10 world10 &`)
+# (one queue per core, e.g. `nohup bash scripts/train-equal-budget.sh 6 10 world10 &` twice: two
+# queues on the same worlds share the runs, each skipping the run the other is training)
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 passes="${1:-6}"

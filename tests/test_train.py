@@ -602,3 +602,26 @@ def test_cli_says_when_bfloat16_is_emulated(
     assert main(cli_args(tmp_path, out, "--epochs", "1", "--precision", "bfloat16")) == 0
     said = "this CPU emulates it" in capsys.readouterr().out
     assert said is not native
+
+
+def test_two_queues_on_one_recipe_skip_the_run_the_other_trains(
+    tmp_path: Path, tiny_kinds, capsys
+) -> None:
+    """A run folder locked by another training process is skipped by a recipe (one queue per
+    core shares the recipe's runs), while a single run into it is still refused."""
+    from filelock import FileLock
+
+    from mepfrnn.train import LOCK_NAME
+
+    world = world_file(tmp_path)
+    runs = [{"model": "tiny"}, {"model": "tinymap", "epochs": 1}]
+    recipe = write_recipe(tmp_path / "r.json", world, tmp_path / "data", runs)
+    root = tmp_path / "ck"
+    busy = root / "tiny6" / "tiny"
+    busy.mkdir(parents=True)
+    with FileLock(busy / LOCK_NAME):
+        assert main(["train", "--recipe", str(recipe), "--out", str(root), "--quiet"]) == 0
+        assert f"{busy}: being trained by another process, skipped" in capsys.readouterr().out
+        assert not has_run(busy) and has_run(root / "tiny6" / "tinymap")
+        assert main(cli_args(tmp_path, busy, "--epochs", "1")) == 2
+        assert "being written by another training run" in capsys.readouterr().err

@@ -41,6 +41,7 @@ from mepfrnn.train import (
     FAST_RECIPE,
     LAST_NAME,
     EpochMetrics,
+    RunBusy,
     TrainConfig,
     TrainResult,
     has_run,
@@ -365,7 +366,15 @@ def run_jobs(jobs: list[Job], args: argparse.Namespace) -> int:
             if args.recipe and job.resume and is_complete(job):
                 print(f"{job.out}: already complete, skipped", flush=True)
                 continue
-            result = run_job(job, stop, args.quiet, args.force)
+            try:
+                result = run_job(job, stop, args.quiet, args.force)
+            except RunBusy:
+                if not args.recipe:
+                    raise
+                # Two queues on one recipe (one per core) share its runs: each skips the run
+                # the other is training and takes the next.
+                print(f"{job.out}: being trained by another process, skipped", flush=True)
+                continue
             best = result.best
             summary = f"best val MSE_c {best.val_mse_c:.4g} (epoch {best.epoch})" if best else ""
             if result.stop_reason == "signal":
