@@ -625,3 +625,19 @@ def test_two_queues_on_one_recipe_skip_the_run_the_other_trains(
         assert not has_run(busy) and has_run(root / "tiny6" / "tinymap")
         assert main(cli_args(tmp_path, busy, "--epochs", "1")) == 2
         assert "being written by another training run" in capsys.readouterr().err
+
+
+def test_a_run_cut_by_minutes_short_of_its_cpu_budget_says_paused(
+    tmp_path: Path, tiny_kinds, capsys
+) -> None:
+    """One invocation's wall-clock --minutes ends a pass, not the run: the command says the
+    run is paused (and --resume continues it), and done only once the CPU budget is spent."""
+    world = world_file(tmp_path)
+    runs = [{"model": "tiny", "budget_minutes": 60, "epochs": 10_000}]
+    recipe = write_recipe(tmp_path / "r.json", world, tmp_path / "data", runs)
+    base = ["train", "--recipe", str(recipe), "--out", str(tmp_path / "ck")]
+    assert main([*base, "--minutes", "0.003"]) == 0
+    out = capsys.readouterr().out
+    assert "paused at the --minutes limit" in out and "done (" not in out
+    assert main([*base, "--resume", "--budget-minutes", "0.001", "--minutes", "1"]) == 0
+    assert "already complete, skipped" in capsys.readouterr().out

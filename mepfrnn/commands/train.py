@@ -384,6 +384,14 @@ def run_jobs(jobs: list[Job], args: argparse.Namespace) -> int:
                     )
                 print(f"stopped after epoch {result.epochs}: {summary}, in {job.out}", flush=True)
                 return 0
+            if result.stop_reason == "budget" and not is_complete(job):
+                # --minutes cut this invocation short of the run's CPU budget: not done
+                print(
+                    f"paused at the --minutes limit: {result.epochs} epochs, {summary}, in "
+                    f"{job.out} (--resume continues it)",
+                    flush=True,
+                )
+                continue
             print(
                 f"done ({result.stop_reason}): {result.epochs} epochs, {summary}, in {job.out}",
                 flush=True,
