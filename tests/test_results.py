@@ -245,6 +245,8 @@ def test_checkpoint_table_shows_cpu_minutes_of_the_budget_and_machines(tmp_path:
     config = manifest["train_config"]
     budget, threads = config["budget_minutes"], config["threads"]
     lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    for line in lines[:-2]:
+        line.pop("machine", None)  # logged before the field existed
     lines[-2]["machine"], lines[-1]["machine"] = "CPU A, 2 cores", "CPU B, 2 cores"
     lines[-1]["cpu_seconds"] = 3456.0
     (run / "metrics.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
