@@ -59,15 +59,15 @@ from mepfrnn.world import World, world_from_json
 
 METRICS_NAME = "metrics.jsonl"
 LOCK_NAME = ".lock"  # held by the run writing the folder (filelock: released even on a kill)
+LAST_NAME = "last.pt"
+RUN_FILES = (MANIFEST_NAME, WEIGHTS_NAME, LAST_NAME, METRICS_NAME)
+LAST_FORMAT = 1
 
 
 class RunBusy(MepfrnnError):
     """The run folder is locked by another training process."""
 
 
-LAST_NAME = "last.pt"
-RUN_FILES = (MANIFEST_NAME, WEIGHTS_NAME, LAST_NAME, METRICS_NAME)
-LAST_FORMAT = 1
 StopReason = Literal["epochs", "budget", "signal"]
 # Changing one of these would make a resumed run a different experiment.
 RESUME_FIXED = ("train_size", "val_size", "seed", "model_args", "sim")

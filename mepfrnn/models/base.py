@@ -11,6 +11,7 @@ particle's hidden state with the same output head, so the app can draw their lat
 from __future__ import annotations
 
 import contextlib
+import functools
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar, Literal
 
@@ -27,6 +28,7 @@ Precision = Literal["float32", "bfloat16"]
 SMALL_BATCH = 8  # up to this many trajectories: no autocast and no compiled step
 
 
+@functools.cache
 def bfloat16_pays(device_type: str) -> bool:
     """Whether bfloat16 matmuls are native on ``device_type``: a GPU, or a CPU with AMX or
     AVX-512 BF16. Elsewhere oneDNN emulates them: on a 2-core AVX2 AMD EPYC, a (4500 x 64) @
