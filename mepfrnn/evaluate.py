@@ -12,6 +12,10 @@ Every filter comes from :func:`mepfrnn.filters.build_filter` and is used only th
   trajectories after one warm-up trajectory. A batched run's time per trajectory is much lower
   and says little about a filter's latency, which is what the paper compares.
 * Per-step error: the mean over trajectories of the xy error at each step, for plots.
+* On a ``subset`` (the first trajectories, Table 2's): the MSE_c mean of the same runs, so a
+  filter can be divided by PF (10 000) on the same trajectories (the ratio that travels
+  between maps), and the mean effective sample size at mid-trajectory, which says whether a
+  filter's weights carry the measurement (1 K: all equal).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from pydantic import BaseModel, Field, field_validator
 
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters import Filter
+from mepfrnn.filters.resampling import effective_sample_size
 from mepfrnn.metrics import fse, mse_c
 from mepfrnn.simulate import Trajectories
 from mepfrnn.specs import build_filter
@@ -59,8 +64,26 @@ class ResultRow(BaseModel):
     likelihood_sigma: float | None = Field(
         None, description="sigma of the range likelihood the filter weights with (PF, MKF)"
     )
+    subset_trajectories: int | None = Field(
+        None, description="the first trajectories the two figures below are taken on"
+    )
+    subset_mse_c_mean: float | None = Field(
+        None, description="MSE_c mean over the first subset_trajectories (the same runs)"
+    )
+    mid_ess_fraction: float | None = Field(
+        None,
+        description="mean effective sample size / particles after step T // 2, over the first "
+        "subset_trajectories; None for a filter without weights",
+    )
 
-    @field_validator("ms_per_step", "likelihood_sigma", mode="before")
+    @field_validator(
+        "ms_per_step",
+        "likelihood_sigma",
+        "subset_trajectories",
+        "subset_mse_c_mean",
+        "mid_ess_fraction",
+        mode="before",
+    )
     @classmethod
     def _blank_is_none(cls, value: object) -> object:
         """A CSV cell left empty (rows_csv writes None so) reads back as None."""
@@ -158,6 +181,28 @@ def time_per_step(
     return (time.perf_counter() - start) * 1e3 / (count * steps)
 
 
+@torch.no_grad()
+def mid_trajectory_ess(
+    filt: Filter, trajectories: Trajectories, *, batch_size: int = DEFAULT_BATCH_SIZE, seed: int = 0
+) -> float | None:
+    """Mean effective sample size / particles after step T // 2 (streaming, unknown start,
+    batch i with seed + i), or None for a filter without weights (HeavyGRU)."""
+    size = batch_size_for(filt, batch_size)
+    middle = trajectories.states.shape[1] // 2
+    total = 0.0
+    for number, start in enumerate(range(0, len(trajectories), size)):
+        part = trajectories.subset(slice(start, start + size))
+        motions, measurements = part.motions.to(filt.device), part.measurements.to(filt.device)
+        filt.reset(len(part), seed=seed + number)
+        for t in range(middle):
+            filt.step(motions[:, t], measurements[:, t])
+        weights = filt.weights()
+        if weights is None:
+            return None
+        total += float(effective_sample_size(weights.double()).sum())
+    return total / len(trajectories) / filt.num_particles
+
+
 def _synchronize(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -171,12 +216,22 @@ def evaluate_filter(
     batch_size: int = DEFAULT_BATCH_SIZE,
     seed: int = 0,
     timing_trajectories: int = DEFAULT_TIMING_TRAJECTORIES,
+    subset: int = 0,
     progress: Progress | None = None,
 ) -> FilterEvaluation:
     """Accuracy over all ``trajectories`` and streaming time (``timing_trajectories`` = 0 skips
-    the timing) of one filter."""
+    the timing) of one filter; with ``subset`` > 0, also the MSE_c mean and the mid-trajectory
+    ESS on the first ``subset`` trajectories."""
     mse, final, per_step = filter_errors(
         filt, trajectories, batch_size=batch_size, seed=seed, progress=progress
+    )
+    first = min(subset, len(trajectories))
+    ess = (
+        mid_trajectory_ess(
+            filt, trajectories.subset(slice(0, first)), batch_size=batch_size, seed=seed
+        )
+        if first > 0
+        else None
     )
     ms = (
         time_per_step(filt, trajectories, timing_trajectories, seed=seed)
@@ -199,6 +254,9 @@ def evaluate_filter(
         parameter_memory_mb=filt.parameter_memory_mb,
         ms_per_step=ms,
         likelihood_sigma=getattr(getattr(filt, "likelihood", None), "sigma", None),
+        subset_trajectories=first or None,
+        subset_mse_c_mean=float(mse[:first].mean()) if first else None,
+        mid_ess_fraction=ess,
     )
     return FilterEvaluation(row=row, per_step_error=[float(e) for e in per_step])
 

@@ -63,12 +63,12 @@ TABLE1_CLASSICAL = ("pf:200", "mkf:50")
 TABLE2_SPECS = ("pf:200", "pf:10000", "mkf:50", "mkf:10000")
 #: The mePFRNN variants whose goals are checked (the paper's and the per-particle-weight one).
 MEPFRNN_KINDS = ("mepfrnn", "mepfrnn-w")
-#: Worlds where mePFRNN should come within 2x of PF (10 000).
-NEAR_PF10000_WORLDS = ("world10", "labyrinth")
-#: "Beats by a wide margin": MSE_c at most this fraction of the classical filter's.
-WIDE_MARGIN = 0.5
-#: "Within 2x of PF (10 000)": MSE_c at most this multiple of PF (10 000)'s.
-NEAR_FACTOR = 2.0
+#: "Beaten by >= 3x" (issue 11): MSE_c at most this fraction of PF (200)'s and MKF (50)'s.
+WIDE_MARGIN = 1 / 3
+#: mePFRNN-S, whose weights should carry the measurement: mean ESS after step T // 2 below
+#: this fraction of its particles, and MSE_c at most this fraction of PF (200)'s.
+SENSOR_ESS_FRACTION = 0.7
+SENSOR_MARGIN = 1 / 5
 DEFAULT_TEST_SIZE = 10_000
 DEFAULT_SWEEP_TEST_SIZE = 1_000
 
@@ -343,7 +343,7 @@ def evaluate_world(
     subset = trajectories.subset(slice(0, sweep_size))
 
     def run(
-        spec: str, filt: Filter, data: Trajectories, timing: int, what: str
+        spec: str, filt: Filter, data: Trajectories, timing: int, what: str, subset_size: int = 0
     ) -> FilterEvaluation:
         start = time.perf_counter()
         evaluation = evaluate_filter(
@@ -353,6 +353,7 @@ def evaluate_world(
             batch_size=config.batch_size,
             seed=config.seed,
             timing_trajectories=timing,
+            subset=subset_size,
         )
         evaluation.row.filter = display_name(filt.kind, filt.num_particles)
         row = evaluation.row
@@ -363,7 +364,7 @@ def evaluate_world(
         return evaluation
 
     timing = config.timing_trajectories
-    table1 = [run(s, f, trajectories, timing, "Table 1") for s, f in neural + classical]
+    table1 = [run(s, f, trajectories, timing, "Table 1", sweep_size) for s, f in neural + classical]
     table2 = [run(s, f, subset, timing, "Table 2") for s, f in sweep]
     reference = [
         run(s, f, subset, 0, "Table 2 reference")
@@ -402,7 +403,7 @@ def evaluate_world(
 
 
 class GoalCheck(BaseModel):
-    """One accuracy goal of issue 6 on one world."""
+    """One accuracy goal of issue 11 on one world."""
 
     world: str
     goal: str
@@ -410,29 +411,99 @@ class GoalCheck(BaseModel):
     detail: str
 
 
-def _ratio_goal(
-    world: str, goal: str, ours: ResultRow | None, other: ResultRow | None, limit: float
+def _ratio(
+    ours: tuple[str, float, int], other: tuple[str, float, int], limit: float
+) -> tuple[Literal["met", "missed"], str]:
+    """Status and numbers of "ours' MSE_c <= limit x other's"; each side is (label, MSE_c,
+    trajectories)."""
+    ratio = ours[1] / other[1] if other[1] > 0 else float("inf")
+    where = f"{ours[2]} trajectories" if ours[2] == other[2] else f"{ours[2]} / {other[2]}"
+    detail = (
+        f"MSE_c {ours[0]} {ours[1]:.4g} vs {other[0]} {other[1]:.4g}: ratio {ratio:.3g} "
+        f"(goal <= {limit:.3g}; {where})"
+    )
+    return ("met" if ratio <= limit else "missed"), detail
+
+
+def _table1(row: ResultRow | None) -> tuple[str, float, int] | None:
+    return None if row is None else (row.filter, row.mse_c_mean, row.trajectories)
+
+
+def _on_table2_trajectories(results: WorldResults, kind: str) -> tuple[str, float, int] | None:
+    """A Table 1 filter's MSE_c on the Table 2 trajectories: its own runs' first ones, or in
+    result files older than that field, its Table 2 reference row."""
+    row = results.row(kind)
+    if row is not None and row.subset_mse_c_mean is not None and row.subset_trajectories:
+        return row.filter, row.subset_mse_c_mean, row.subset_trajectories
+    return _table1(results.row(kind, "reference"))
+
+
+def pf10000_ratio(results: WorldResults, kind: str) -> float | None:
+    """MSE_c of a Table 1 filter / PF (10 000)'s, both on the Table 2 trajectories: the
+    figure that travels between maps (None where either is missing)."""
+    ours, reference = _on_table2_trajectories(results, kind), _table1(results.row("pf:10000", 2))
+    if ours is None or reference is None or reference[1] <= 0:
+        return None
+    return ours[1] / reference[1]
+
+
+def _goal(
+    world: str,
+    goal: str,
+    ours: tuple[str, float, int] | None,
+    other: tuple[str, float, int] | None,
+    limit: float,
 ) -> GoalCheck:
-    """Met when ours' MSE_c <= limit x other's MSE_c."""
     if ours is None or other is None:
         absent = "the filter's own row is missing" if ours is None else "no row to compare with"
         return GoalCheck(world=world, goal=goal, status="n/a", detail=absent)
-    ratio = ours.mse_c_mean / other.mse_c_mean if other.mse_c_mean > 0 else float("inf")
-    status: Literal["met", "missed"] = "met" if ratio <= limit else "missed"
-    detail = (
-        f"MSE_c {ours.filter} {ours.mse_c_mean:.4g} vs {other.filter} {other.mse_c_mean:.4g}: "
-        f"ratio {ratio:.3g} (goal <= {limit:g}; {ours.trajectories} trajectories)"
-    )
+    status, detail = _ratio(ours, other, limit)
     return GoalCheck(world=world, goal=goal, status=status, detail=detail)
 
 
-def check_goals(results: WorldResults) -> list[GoalCheck]:
-    """The accuracy goals for each mePFRNN variant on ``results.world``:
+def _fewer_parameters(world: str, name: str, ours: ResultRow, results: WorldResults) -> GoalCheck:
+    goal = f"{name} has fewer parameters than PFRNN, HeavyGRU, EnsembleGRU"
+    bigger = [results.row(k) for k in ("pfrnn", "heavygru", "ensemblegru")]
+    present = [r for r in bigger if r is not None]
+    if not present:
+        return GoalCheck(world=world, goal=goal, status="n/a", detail="no baseline checkpoints")
+    fewer = all(ours.num_parameters < r.num_parameters for r in present)
+    absent = len(bigger) - len(present)
+    status: Literal["met", "missed", "n/a"] = "met" if fewer else "missed"
+    if fewer and absent:
+        status = "n/a"
+    numbers = ", ".join(f"{r.filter} {_spaced(r.num_parameters)}" for r in present)
+    detail = f"{name} {_spaced(ours.num_parameters)} vs {numbers}"
+    if absent:
+        detail += f" ({absent} baseline(s) missing)"
+    return GoalCheck(world=world, goal=goal, status=status, detail=detail)
 
-    * MSE_c at most :data:`WIDE_MARGIN` x that of PF (200), and of MKF (50) (Table 1);
-    * fewer trainable parameters than PFRNN, HeavyGRU and EnsembleGRU;
-    * on world10 and labyrinth: MSE_c at most :data:`NEAR_FACTOR` x PF (10 000)'s, both on the
-      Table 2 trajectories.
+
+def _sensor_weights(world: str, row: ResultRow | None) -> GoalCheck:
+    goal = (
+        "mePFRNN-S's weights carry the measurement (mean ESS after step T/2 < "
+        f"{SENSOR_ESS_FRACTION:g} K)"
+    )
+    if row is None or row.mid_ess_fraction is None:
+        detail = "no checkpoint" if row is None else "ESS not measured (an older result file)"
+        return GoalCheck(world=world, goal=goal, status="n/a", detail=detail)
+    met = row.mid_ess_fraction < SENSOR_ESS_FRACTION
+    detail = (
+        f"mean ESS {row.mid_ess_fraction * row.num_particles:.3g} of {row.num_particles} "
+        f"= {row.mid_ess_fraction:.3g} K ({row.subset_trajectories} trajectories)"
+    )
+    return GoalCheck(world=world, goal=goal, status="met" if met else "missed", detail=detail)
+
+
+def check_goals(results: WorldResults) -> list[GoalCheck]:
+    """The accuracy goals of issue 11 on ``results.world`` (targets, not tests):
+
+    * each mePFRNN variant: MSE_c at most :data:`WIDE_MARGIN` x that of PF (200) and of
+      MKF (50) (Table 1), and fewer trainable parameters than PFRNN, HeavyGRU and EnsembleGRU;
+    * mePFRNN: MSE_c / PF (10 000)'s at most the paper's ratio on this world, both on the
+      Table 2 trajectories; mePFRNN-W: MSE_c at most mePFRNN's;
+    * mePFRNN-S: mean ESS after step T // 2 below :data:`SENSOR_ESS_FRACTION` K, and MSE_c at
+      most :data:`SENSOR_MARGIN` x PF (200)'s.
     """
     world = results.world
     checks: list[GoalCheck] = []
@@ -447,57 +518,49 @@ def check_goals(results: WorldResults) -> list[GoalCheck]:
             )
             continue
         for spec in TABLE1_CLASSICAL:
-            other = results.row(spec)
             label = display_name(*_kind_count(spec))
             checks.append(
-                _ratio_goal(
+                _goal(
                     world,
-                    f"{name} beats {label} by a wide margin (MSE_c ratio <= {WIDE_MARGIN:g})",
-                    ours,
-                    other,
+                    f"{name} beats {label} by >= 3x (MSE_c ratio <= {WIDE_MARGIN:.3g})",
+                    _table1(ours),
+                    _table1(results.row(spec)),
                     WIDE_MARGIN,
                 )
             )
-        bigger = [results.row(k) for k in ("pfrnn", "heavygru", "ensemblegru")]
-        present = [r for r in bigger if r is not None]
-        if not present:
-            checks.append(
-                GoalCheck(
-                    world=world,
-                    goal=f"{name} has fewer parameters than PFRNN, HeavyGRU, EnsembleGRU",
-                    status="n/a",
-                    detail="no baseline checkpoints",
-                )
+        checks.append(_fewer_parameters(world, name, ours, results))
+    paper = paper_ratio(world, "mepfrnn")
+    if paper is not None:
+        limit = round(paper, 2)
+        checks.append(
+            _goal(
+                world,
+                f"mePFRNN / PF (10 000) at most the paper's {limit:g} (MSE_c ratio)",
+                _on_table2_trajectories(results, "mepfrnn"),
+                _table1(results.row("pf:10000", 2)),
+                limit,
             )
-        else:
-            fewer = all(ours.num_parameters < r.num_parameters for r in present)
-            absent = len(bigger) - len(present)
-            status: Literal["met", "missed", "n/a"] = "met" if fewer else "missed"
-            if fewer and absent:
-                status = "n/a"
-            numbers = ", ".join(f"{r.filter} {_spaced(r.num_parameters)}" for r in present)
-            detail = f"{name} {_spaced(ours.num_parameters)} vs {numbers}"
-            if absent:
-                detail += f" ({absent} baseline(s) missing)"
-            checks.append(
-                GoalCheck(
-                    world=world,
-                    goal=f"{name} has fewer parameters than PFRNN, HeavyGRU, EnsembleGRU",
-                    status=status,
-                    detail=detail,
-                )
-            )
-        if world in NEAR_PF10000_WORLDS:
-            checks.append(
-                _ratio_goal(
-                    world,
-                    f"{name} within {NEAR_FACTOR:g}x of PF (10 000) (MSE_c ratio <= "
-                    f"{NEAR_FACTOR:g})",
-                    results.row(kind, "reference"),
-                    results.row("pf:10000", 2),
-                    NEAR_FACTOR,
-                )
-            )
+        )
+    checks.append(
+        _goal(
+            world,
+            "mePFRNN-W at least as good as mePFRNN (MSE_c ratio <= 1)",
+            _table1(results.row("mepfrnn-w")),
+            _table1(results.row("mepfrnn")),
+            1.0,
+        )
+    )
+    sensor = results.row("mepfrnn-s")
+    checks.append(_sensor_weights(world, sensor))
+    checks.append(
+        _goal(
+            world,
+            f"mePFRNN-S beats PF (200) by >= 5x (MSE_c ratio <= {SENSOR_MARGIN:g})",
+            _table1(sensor),
+            _table1(results.row("pf:200")),
+            SENSOR_MARGIN,
+        )
+    )
     return checks
 
 
@@ -536,6 +599,9 @@ def table_rows(results: Sequence[FilterEvaluation]) -> list[ResultRow]:
 
 __all__ = [
     "MEPFRNN_KINDS",
+    "SENSOR_ESS_FRACTION",
+    "SENSOR_MARGIN",
+    "WIDE_MARGIN",
     "PAPER_FIGURES",
     "PAPER_NOTE",
     "TABLE1_CLASSICAL",
@@ -550,6 +616,8 @@ __all__ = [
     "evaluate_world",
     "load_results",
     "paper_figures",
+    "paper_ratio",
+    "pf10000_ratio",
     "results_json",
     "shipped_checkpoint",
     "summarize_checkpoint",

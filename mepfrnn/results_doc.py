@@ -27,9 +27,9 @@ from mepfrnn.evaluate import (
 )
 from mepfrnn.kinds import COLORS
 from mepfrnn.results import (
-    NEAR_FACTOR,
     PAPER_NOTE,
-    WIDE_MARGIN,
+    SENSOR_ESS_FRACTION,
+    SENSOR_MARGIN,
     CheckpointSummary,
     GoalCheck,
     Log,
@@ -39,6 +39,8 @@ from mepfrnn.results import (
     evaluate_world,
     load_results,
     paper_figures,
+    paper_ratio,
+    pf10000_ratio,
     results_json,
 )
 from mepfrnn.world import get_world, world_paths
@@ -118,16 +120,25 @@ def _paper_key(row: ResultRow) -> str:
     return row.kind if row.kind not in ("pf", "mkf") else f"{row.kind}:{row.num_particles}"
 
 
+def _ratio_text(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3g}"
+
+
 def table1_markdown(results: WorldResults) -> str:
-    """Table 1 with the paper's figures beside ours."""
+    """Table 1 with the paper's figures beside ours, each filter's MSE_c / PF (10 000)'s (ours
+    on the Table 2 trajectories, the paper's from its two tables) and its mid-trajectory ESS."""
     lines = []
     for evaluation in results.table1:
         r = evaluation.row
-        paper = paper_figures(results.world, _paper_key(r))
+        key = _paper_key(r)
+        paper = paper_figures(results.world, key)
         lines.append(
             [
                 r.filter,
                 _mean_std(r.mse_c_mean, r.mse_c_std),
+                _ratio_text(pf10000_ratio(results, key)),
+                _ratio_text(paper_ratio(results.world, key)),
+                "n/a" if r.mid_ess_fraction is None else f"{r.mid_ess_fraction:.2f}",
                 _mean_std(r.fse_mean, r.fse_std),
                 _int(r.num_parameters),
                 _int(r.num_particles),
@@ -142,6 +153,9 @@ def table1_markdown(results: WorldResults) -> str:
     header = [
         "Filter",
         "MSE_c",
+        "vs PF 10k",
+        "Paper vs PF 10k",
+        "ESS / K at T/2",
         "FSE",
         "Trainable parameters",
         "Particles",
@@ -355,12 +369,21 @@ def document_block(worlds: Sequence[WorldResults], files: Path, plotted: set[str
         "`docs/filters.md`), the MKF's r is 0.3.\n",
         settings_markdown(worlds),
         f"The paper's figures. {PAPER_NOTE}\n",
+        "## The ratio to PF (10 000), and the weights\n",
+        "Our maps are not the paper's, so the column that travels between them is *vs PF "
+        "10k*: a filter's MSE_c divided by PF (10 000)'s on the same trajectories (the first M "
+        "of Table 1's runs, those of Table 2), beside the paper's own ratio (its Table 1 row "
+        "over its Table 2 PF (10 000) row). *ESS / K at T/2* is the mean effective sample "
+        "size of a filter's weights after the middle step, over the same M trajectories, as a "
+        "fraction of its particles: 1 means equal weights (the weights carry nothing), a PF's "
+        "is far below 1 after a measurement.\n",
         "## Accuracy goals\n",
-        f"From issue 6 (targets, not tests), for both mePFRNN variants: MSE_c at most "
-        f'{WIDE_MARGIN:g} x that of PF (200) and of MKF (50) (Table 1; our reading of "by a '
-        f'wide margin"), fewer trainable parameters than PFRNN, HeavyGRU and EnsembleGRU, and '
-        f"on world10 and the labyrinth MSE_c at most {NEAR_FACTOR:g} x that of PF (10 000), "
-        "compared on the Table 2 trajectories.\n",
+        "From issue 11 (targets, not tests): each mePFRNN variant beats PF (200) and MKF (50) "
+        "by at least 3x in MSE_c (Table 1) with fewer trainable parameters than PFRNN, "
+        "HeavyGRU and EnsembleGRU; mePFRNN's MSE_c / PF (10 000)'s is at most the paper's "
+        "ratio on the same world (on the Table 2 trajectories); mePFRNN-W is at least as good "
+        "as mePFRNN; mePFRNN-S has a mean ESS after the middle step below "
+        f"{SENSOR_ESS_FRACTION:g} K and an MSE_c at most {SENSOR_MARGIN:g} x PF (200)'s.\n",
         goals_markdown(checks),
     ]
     parts.extend(world_markdown(r, files, r.world in plotted) for r in worlds)

@@ -113,6 +113,54 @@ def test_errors_match_the_filters_own_run(world: World, data: Trajectories) -> N
     assert torch.allclose(mse, expected)
 
 
+def test_subset_figures_are_the_first_trajectories_of_the_same_runs(
+    world: World, data: Trajectories
+) -> None:
+    from mepfrnn.filters.pf import ParticleFilter
+
+    pf = ParticleFilter(world, SimConfig(), 50)
+    row = evaluate_filter(pf, data, batch_size=3, seed=2, timing_trajectories=0, subset=3).row
+    first, _, _ = filter_errors(pf, data.subset(slice(0, 3)), batch_size=3, seed=2)
+    assert row.subset_trajectories == 3
+    assert row.subset_mse_c_mean == pytest.approx(float(first.mean()), rel=1e-6)
+    assert row.subset_mse_c_mean != pytest.approx(row.mse_c_mean)  # not the whole table's
+    # without a subset, neither figure is made
+    plain = evaluate_filter(pf, data, batch_size=3, timing_trajectories=0).row
+    assert (plain.subset_trajectories, plain.subset_mse_c_mean, plain.mid_ess_fraction) == (
+        None,
+        None,
+        None,
+    )
+
+
+class EqualWeights(Drift):
+    """Drift with 4 particles of equal weight (an ensemble)."""
+
+    @property
+    def num_particles(self) -> int:
+        return 4
+
+    def weights(self) -> torch.Tensor:
+        return torch.full((self.batch_size, 4), 0.25)
+
+
+def test_mid_trajectory_ess_is_a_fraction_of_the_particles(
+    world: World, data: Trajectories
+) -> None:
+    from mepfrnn.evaluate import mid_trajectory_ess
+    from mepfrnn.filters.pf import ParticleFilter
+
+    assert mid_trajectory_ess(Drift(world), data) is None  # no weights
+    equal = EqualWeights(world)
+    assert mid_trajectory_ess(equal, data, batch_size=3) == pytest.approx(1.0)
+    assert equal.t == 6  # stopped after step T // 2 of 12
+    pf = ParticleFilter(world, SimConfig(), 200)
+    ess = mid_trajectory_ess(pf, data, seed=1)
+    assert ess is not None and 0.0 < ess < 0.7  # a measurement makes a PF's weights uneven
+    w = pf.weights()
+    assert ess == pytest.approx(float((1 / (w.double() ** 2).sum(-1)).mean()) / 200, rel=1e-6)
+
+
 def test_per_step_curves_of_several_filters(world: World, data: Trajectories) -> None:
     from mepfrnn.evaluate import evaluate_filters, per_step_errors
 

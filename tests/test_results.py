@@ -76,39 +76,73 @@ def by_goal(checks, variant: str) -> dict[str, str]:
 
 
 def test_goals_are_met_or_missed_from_the_numbers() -> None:
+    sensor = evaluation("mepfrnn-s", 0.45, 28_768)
+    sensor.row.mid_ess_fraction, sensor.row.subset_trajectories = 0.5, 50
+    me = evaluation("mepfrnn", 0.8, 28_802)
+    me.row.subset_mse_c_mean, me.row.subset_trajectories = 1.1, 50  # on Table 2's trajectories
     table1 = [
-        evaluation("mepfrnn", 1.0, 28_802),
-        evaluation("mepfrnn-w", 3.0, 29_122),
+        me,
+        evaluation("mepfrnn-w", 0.9, 29_122),
+        sensor,
         evaluation("pfrnn", 2.0, 99_472),
         evaluation("heavygru", 2.0, 2_986_311),
         evaluation("ensemblegru", 2.0, 29_000),  # more than mePFRNN, fewer than mePFRNN-W
         evaluation("pf", 2.5, 0, 200),
         evaluation("mkf", 1.9, 0, 50),
     ]
-    table2 = [evaluation("pf", 0.6, 0, 10_000, 50)]
-    reference = [evaluation("mepfrnn", 1.1, 28_802, 30, 50), evaluation("mepfrnn-w", 1.3)]
+    table2 = [evaluation("pf", 0.8, 0, 10_000, 50)]
+    reference = [evaluation("mepfrnn", 9.9, 28_802, 30, 50)]  # older files: used only without
     checks = check_goals(world_results("world10", table1, table2, reference))
-    me = by_goal(checks, "mePFRNN")
-    assert me == {
-        "mePFRNN beats PF": "met",  # 1.0 / 2.5 = 0.4 <= 0.5
-        "mePFRNN beats MKF": "missed",  # 1.0 / 1.9 = 0.53
+    assert by_goal(checks, "mePFRNN") == {
+        "mePFRNN beats PF": "met",  # 0.8 / 2.5 = 0.32 <= 1/3
+        "mePFRNN beats MKF": "missed",  # 0.8 / 1.9 = 0.42
         "mePFRNN has fewer parameters than PFRNN, HeavyGRU, EnsembleGRU": "met",
-        "mePFRNN within 2x of PF": "met",  # 1.1 / 0.6 = 1.83 on the Table 2 trajectories
+        "mePFRNN / PF": "met",  # 1.1 / 0.8 = 1.375 <= the paper's 0.87 / 0.58 = 1.5
     }
     w = by_goal(checks, "mePFRNN-W")
-    assert w["mePFRNN-W beats PF"] == "missed"
+    assert w["mePFRNN-W beats PF"] == "missed"  # 0.36
     assert w["mePFRNN-W has fewer parameters than PFRNN, HeavyGRU, EnsembleGRU"] == "missed"
-    assert w["mePFRNN-W within 2x of PF"] == "missed"  # 1.3 / 0.6 = 2.17
+    assert w["mePFRNN-W at least as good as mePFRNN"] == "missed"  # 0.9 > 0.8
+    s = by_goal(checks, "mePFRNN-S")
+    assert s == {"mePFRNN-S beats PF": "met"}  # 0.45 / 2.5 = 0.18 <= 0.2
+    weights = next(c for c in checks if c.goal.startswith("mePFRNN-S's weights"))
+    assert weights.status == "met" and "15 of 30" in weights.detail  # ESS 0.5 K
     detail = next(c.detail for c in checks if c.goal.startswith("mePFRNN beats MKF"))
-    assert "ratio 0.526" in detail
+    assert "ratio 0.421" in detail
+    ratio = next(c.detail for c in checks if c.goal.startswith("mePFRNN / PF"))
+    assert "ratio 1.38" in ratio and "50 trajectories" in ratio
+    # an older result file without the subset figure falls back to its reference row
+    me.row.subset_mse_c_mean = None
+    older = check_goals(world_results("world10", table1, table2, reference))
+    assert by_goal(older, "mePFRNN")["mePFRNN / PF"] == "missed"  # 9.9 / 0.8
+    sensor.row.mid_ess_fraction = 0.75
+    again = check_goals(world_results("world10", table1, table2, reference))
+    assert next(c for c in again if c.goal.startswith("mePFRNN-S's")).status == "missed"
 
 
 def test_goals_without_rows_are_not_applicable() -> None:
     checks = check_goals(world_results("world18", [evaluation("pf", 2.0, 0, 200)]))
-    assert [c.status for c in checks] == ["n/a", "n/a"]  # one line per variant
-    checks = check_goals(world_results("world18", [evaluation("mepfrnn", 1.0, 28_802)]))
     assert {c.status for c in checks} == {"n/a"}
-    assert not any("10 000" in c.goal for c in checks)  # world18 has no PF (10 000) goal
+    assert [c.goal for c in checks][:2] == ["mePFRNN: all goals", "mePFRNN-W: all goals"]
+    checks = check_goals(world_results("world18", [evaluation("mepfrnn", 1.0, 28_802)]))
+    assert {c.status for c in checks} == {"n/a"}  # nothing to compare it with
+    assert any("2.27" in c.goal for c in checks)  # the paper's world18 ratio, 6.89 / 3.04
+
+
+def test_the_ratio_column_divides_by_pf10000_on_the_same_trajectories(tmp_path: Path) -> None:
+    from mepfrnn.results_doc import table1_markdown
+
+    me = evaluation("mepfrnn", 0.8, 28_802)
+    me.row.subset_mse_c_mean, me.row.subset_trajectories, me.row.mid_ess_fraction = 1.2, 50, 0.98
+    table = table1_markdown(
+        world_results(
+            "world10", [me, evaluation("pf", 2.5, 0, 200)], [evaluation("pf", 0.8, 0, 10_000)]
+        )
+    )
+    header, _, mine, pf = table.splitlines()[:4]
+    assert "| vs PF 10k | Paper vs PF 10k | ESS / K at T/2 |" in header
+    assert "| 1.5 | 1.5 | 0.98 |" in mine  # ours 1.2 / 0.8; the paper's 0.87 / 0.58
+    assert "| n/a | 23.6 | n/a |" in pf  # PF (200) without a subset figure; paper 13.70 / 0.58
 
 
 def test_paper_figures_quote_both_tables() -> None:
