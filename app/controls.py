@@ -66,7 +66,7 @@ PHASE_TEXT = {
     "predict": "**1 predict**: every particle moved by the known motion plus noise; the "
     "weights are those it carried in (equal after a resampling).",
     "weight": "**2 weight**: the measurement reweights each particle by how well its "
-    "distances to the beacons match the measured ranges (size and opacity = weight).",
+    "distances to the beacons match the measured ranges (size and shade = weight).",
     "resample": "**3 resample**: K particles drawn by weight: heavy ones are copied, light "
     "ones die, all weights equal again. Then the next step predicts.",
 }

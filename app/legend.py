@@ -87,8 +87,8 @@ def legend_html(
     if any(f.has_cloud for f in filters):
         rows.append(
             '<div style="margin:2px 0 4px 6px;color:#555">particle <b>size</b> = its weight '
-            "against uniform (larger: heavier than 1/K), <b>opacity</b> = its weight against "
-            "the heaviest particle; a particle points along its heading</div>"
+            "against uniform (larger: heavier than 1/K), <b>shade</b> = its weight against "
+            "the heaviest particle (paler: lighter); a particle points along its heading</div>"
         )
     diamond = f'<polygon points="10,2 17,9 10,16 3,9" fill="{css(BEACON_COLOR)}"/>'
     rows.append(

@@ -5,8 +5,8 @@ Scene tree (names are stable, so tests and extension panels can find nodes)::
     /world/floor  /world/grid  /world/obstacles  /world/beacons  /world/border
     /truth/path   /truth/pose (a frame with /halo and /body arrow meshes)
     /filters/<kind>/cloud     batched arrow glyphs, one per particle: heading as orientation,
-                              size by weight relative to uniform, opacity by weight relative to
-                              the heaviest particle
+                              size by weight relative to uniform, shade (the filter's colour
+                              faded toward the floor's) by weight relative to the heaviest
     /filters/<kind>/estimate  oriented arrow marker in the filter's colour (with a white halo)
     /filters/<kind>/path      estimated trajectory as a line
 
@@ -23,6 +23,7 @@ import viser
 
 from mepfrnn.explain import likelihood_map
 from mepfrnn.filters.pf import DEFAULT_PARTICLES, likelihood_sigma
+from mepfrnn.kinds import Color
 from mepfrnn.lab.geometry import (
     ARROW_FACES,
     ARROW_VERTICES,
@@ -95,8 +96,23 @@ def drawn_stride(count: int) -> int:
     return max(1, -(-count // MAX_DRAWN_PARTICLES))
 
 
+def shaded(colors: Color | np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """``colors`` (one RGB 0-255, or (N, 3)) as seen at opacity ``alpha`` (N,) over the floor,
+    as opaque colours (N, 3) uint8: how the scene shows a glyph's weight.
+
+    Why not viser's per-instance opacities: its client (1.1) builds a batched mesh's material
+    from the opacity array itself, so every new array rebuilds the material and the whole
+    instanced mesh, and a frame drawn between the old mesh's disposal and the new one's mount
+    draws it without its instance-index attribute (GL_INVALID_OPERATION in the console, and a
+    rebuild per step). Colours update in place."""
+    a = np.clip(np.asarray(alpha, dtype=np.float64), 0.0, 1.0)[:, None]
+    c = np.broadcast_to(np.asarray(colors, dtype=np.float64), (len(a), 3))
+    return np.rint(a * c + (1.0 - a) * np.asarray(FLOOR_COLOR, np.float64)).astype(np.uint8)
+
+
 def weight_glyphs(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-particle glyph scale and opacity from normalised weights (K,).
+    """Per-particle glyph scale and opacity (drawn as :func:`shaded` colours) from normalised
+    weights (K,).
 
     Size grows with the weight relative to uniform (K * w: 1 for a uniform cloud, up to 4x
     drawn 1.8x as large, negligible ones 0.55x); opacity is the weight relative to the heaviest
@@ -168,7 +184,7 @@ class _Marker:
 
 
 class _FilterNodes:
-    """The nodes of one filter: cloud (lazy, sized to its particle count), marker and path."""
+    """The nodes of one filter: cloud (made on first draw, resized in place), marker and path."""
 
     def __init__(
         self,
@@ -183,6 +199,7 @@ class _FilterNodes:
         self.root = f"/filters/{kind}"
         self.cloud: viser.BatchedMeshHandle | None = None
         self.cloud_size = -1
+        self.alpha = np.ones(0, dtype=np.float32)  # the drawn particles' opacities
         self.path = scene.add_line_segments(
             f"{self.root}/path",
             polyline_segments(np.zeros((1, 2)), self.z),
@@ -206,12 +223,11 @@ class _FilterNodes:
             return
         stride = drawn_stride(len(f.particles))
         p, w = f.particles[::stride], f.weights[::stride]
-        scale, opacity = weight_glyphs(w)
+        scale, self.alpha = weight_glyphs(w)
+        colors = shaded(self.color, self.alpha)
         positions = np.concatenate([p[:, :2], np.full((len(p), 1), self.z)], axis=1)
         wxyzs = yaw_wxyz(p[:, 2])
-        if self.cloud is None or self.cloud_size != len(p):
-            if self.cloud is not None:
-                self.cloud.remove()
+        if self.cloud is None:
             self.cloud = self.scene.add_batched_meshes_simple(
                 f"{self.root}/cloud",
                 ARROW_VERTICES * self.style.particle,
@@ -219,8 +235,7 @@ class _FilterNodes:
                 batched_wxyzs=wxyzs,
                 batched_positions=positions,
                 batched_scales=scale,
-                batched_colors=self.color,
-                batched_opacities=opacity,
+                batched_colors=colors,
                 lod="off",
                 side="double",
                 flat_shading=True,
@@ -229,10 +244,12 @@ class _FilterNodes:
             )
             self.cloud_size = len(p)
             return
+        # A new particle count resizes the node in place (same mesh, same material).
         self.cloud.batched_positions = positions
         self.cloud.batched_wxyzs = wxyzs
         self.cloud.batched_scales = scale
-        self.cloud.batched_opacities = opacity
+        self.cloud.batched_colors = colors
+        self.cloud_size = len(p)
 
     def remove(self) -> None:
         self.scene.remove_by_name(self.root)
@@ -439,20 +456,21 @@ class SceneView:
 
     def recolor_cloud(self, kind: str, colors: np.ndarray | None) -> bool:
         """Colour a filter's drawn cloud per particle, ``colors`` (K, 3) RGB 0-255, or back
-        to the filter's own colour with None (for extension panels, e.g. mode colouring).
-        The colours last until the next call or until the cloud is recreated. False when
-        the filter has no drawn cloud of K particles (drawn thinned: :func:`drawn_stride`)."""
+        to the filter's own colour with None (for extension panels, e.g. mode colouring),
+        shaded by weight as always. The colours last until the next frame is drawn (a panel
+        recolours after each draw). False when the filter has no drawn cloud of K particles
+        (drawn thinned: :func:`drawn_stride`)."""
         nodes = self._filters.get(kind)
         if nodes is None or nodes.cloud is None:
             return False
         if colors is None:
-            nodes.cloud.batched_colors = np.asarray(nodes.color, dtype=np.uint8)
+            nodes.cloud.batched_colors = shaded(nodes.color, nodes.alpha)
             return True
         colors = np.asarray(colors)
         colors = colors[:: drawn_stride(len(colors))]  # the particles the cloud draws
         if colors.shape != (nodes.cloud_size, 3):
             return False
-        nodes.cloud.batched_colors = colors.astype(np.uint8)
+        nodes.cloud.batched_colors = shaded(colors, nodes.alpha)
         return True
 
     def clear(self) -> None:

@@ -32,7 +32,7 @@ from mepfrnn.lab.geometry import ARROW_FACES, ARROW_VERTICES, yaw_wxyz
 from mepfrnn.lab.history import FilterTrack, Trajectory
 from mepfrnn.lab.panels import Panel, register_panel
 from mepfrnn.lab.plots import _Chart, css
-from mepfrnn.lab.scene import WALL_HEIGHT, Style
+from mepfrnn.lab.scene import WALL_HEIGHT, Style, shaded
 from mepfrnn.lab.session import FilterFrame, Frame
 from mepfrnn.lab.text import counted, noun_for
 from mepfrnn.modes import DEFAULT_MAX_MODES, Modes, find_modes, mode_ambiguity, thin
@@ -358,13 +358,14 @@ class SymmetryPanel(Panel):
         z = WALL_HEIGHT + 0.2  # above the beacons and the truth's path
         positions = np.concatenate([poses[:, :2], np.full((len(poses), 1), z)], axis=1)
         wxyzs = yaw_wxyz(poses[:, 2])
-        colors = np.array([GHOST_STYLE[k][0] for k in kinds], dtype=np.uint8)
-        opacities = np.array([GHOST_STYLE[k][1] for k in kinds], dtype=np.float32)
+        colors = shaded(
+            np.array([GHOST_STYLE[k][0] for k in kinds]),
+            np.array([GHOST_STYLE[k][1] for k in kinds]),
+        )
         if self._ghosts is not None and len(self._ghosts.batched_positions) == len(poses):
             self._ghosts.batched_positions = positions
             self._ghosts.batched_wxyzs = wxyzs
             self._ghosts.batched_colors = colors
-            self._ghosts.batched_opacities = opacities
             return
         self._remove_ghosts()
         self._ghosts = self.ctx.scene.add_batched_meshes_simple(
@@ -374,7 +375,6 @@ class SymmetryPanel(Panel):
             batched_wxyzs=wxyzs,
             batched_positions=positions,
             batched_colors=colors,
-            batched_opacities=opacities,
             lod="off",
             side="double",
             flat_shading=True,

@@ -75,7 +75,7 @@ def snapshot(tab: Tab) -> dict[str, np.ndarray | str]:
         cloud = tab.client.scene.get_handle_by_name(f"/filters/{kind}/cloud")
         if cloud is not None:
             shot[f"{kind}/cloud"] = np.array(cloud.batched_positions)
-            shot[f"{kind}/opacity"] = np.array(cloud.batched_opacities)
+            shot[f"{kind}/shade"] = np.array(cloud.batched_colors)
     return shot
 
 

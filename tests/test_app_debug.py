@@ -20,6 +20,7 @@ from mepfrnn.lab.failures_panel import (
     SearchState,
     shown_step,
 )
+from mepfrnn.lab.scene import FLOOR_COLOR, shaded, weight_glyphs
 from mepfrnn.lab.server import Lab
 from mepfrnn.lab.symmetry_panel import (
     GHOST_STYLE,
@@ -91,8 +92,9 @@ def test_ghost_markers_are_the_d4_twins_of_the_true_pose(browser: Browser) -> No
         heading_got = yaw(np.asarray(ghosts.batched_wxyzs, dtype=np.float64))[order_got]
         heading_exp = expected[order_exp, 2]
         np.testing.assert_allclose(np.cos(heading_got - heading_exp), 1.0, atol=1e-4)
-        # All exact: one translucent style.
-        np.testing.assert_allclose(ghosts.batched_opacities, GHOST_STYLE["exact"][1])
+        # All exact: one faint style, a shade of the exact twins' colour over the floor.
+        exact = shaded(*[np.array([value]) for value in GHOST_STYLE["exact"]])
+        assert (np.asarray(ghosts.batched_colors) == exact).all()
         assert f"**{len(expected)}** twins" in panel.twin_info.content
     assert 7 in counts  # a pose off the axes has all 7 twins
     panel.ghosts.value = False
@@ -112,10 +114,11 @@ def test_no_ghosts_in_the_labyrinth_and_fainter_local_ones_in_world18(browser: B
     assert "no symmetry" in panel.twin_info.content
     tab.controls.world.value = "world18"
     ghosts = node(tab, TWINS)
-    opacities = np.unique(np.asarray(ghosts.batched_opacities, dtype=np.float64))
-    exact, local = GHOST_STYLE["exact"][1], GHOST_STYLE["local"][1]
-    np.testing.assert_allclose(opacities, sorted([local, exact]), atol=1e-6)
-    assert local < exact
+    shades = {tuple(c) for c in np.asarray(ghosts.batched_colors)}
+    exact, local = (shaded(np.array([c]), np.array([a]))[0] for c, a in GHOST_STYLE.values())
+    assert shades == {tuple(exact), tuple(local)}
+    floor = np.array(FLOOR_COLOR)
+    assert np.abs(local - floor).sum() < np.abs(exact - floor).sum()  # local twins are fainter
 
 
 # --- modes ----------------------------------------------------------------------------------
@@ -126,14 +129,16 @@ def test_colour_by_mode_recolours_the_clouds_and_labels_the_masses(browser: Brow
     tab.controls.time.value = 3
     pf_colour = tuple(tab.session.tracks["pf"].color)
     cloud = node(tab, "/filters/pf/cloud")
-    assert tuple(np.asarray(cloud.batched_colors).reshape(-1, 3)[0]) == pf_colour
+    assert (np.asarray(cloud.batched_colors) == own_shades(tab, "pf")).all()
     panel.color_modes.value = True
     colours = np.asarray(node(tab, "/filters/pf/cloud").batched_colors)
     frame = tab.session.frame()
     pf = next(f for f in frame.filters if f.slot == "pf")
     modes = find_modes(torch.from_numpy(pf.particles), torch.from_numpy(pf.weights))
     assert int(modes.num_modes) >= 2  # an early cloud is spread over the world
-    np.testing.assert_array_equal(colours, mode_colors(modes.assignment.numpy()))
+    # each particle in its mode's colour, shaded by its weight as always
+    alpha = weight_glyphs(pf.weights)[1]
+    np.testing.assert_array_equal(colours, shaded(mode_colors(modes.assignment.numpy()), alpha))
     assert len(np.unique(colours, axis=0)) >= 2
     lines = mode_label_lines(tab)
     assert f"PF (200) 1: {modes.summary()[0].mass:.0%}" in lines
@@ -143,7 +148,8 @@ def test_colour_by_mode_recolours_the_clouds_and_labels_the_masses(browser: Brow
     pf = next(f for f in tab.session.frame().filters if f.slot == "pf")
     modes = find_modes(torch.from_numpy(pf.particles), torch.from_numpy(pf.weights))
     np.testing.assert_array_equal(
-        node(tab, "/filters/pf/cloud").batched_colors, mode_colors(modes.assignment.numpy())
+        node(tab, "/filters/pf/cloud").batched_colors,
+        shaded(mode_colors(modes.assignment.numpy()), weight_glyphs(pf.weights)[1]),
     )
     # Both clouds have converged on the truth: their heaviest modes share one label, and no
     # two labels are drawn within the merge radius of each other.
@@ -162,12 +168,19 @@ def test_colour_by_mode_recolours_the_clouds_and_labels_the_masses(browser: Brow
     # Only the PF: the MKF gets its own colour back and loses its labels.
     panel.mode_filter.value = "PF (200)"
     mkf = np.asarray(node(tab, "/filters/mkf/cloud").batched_colors).reshape(-1, 3)
-    assert (mkf == np.array(tab.session.tracks["mkf"].color)).all()
+    assert (mkf == own_shades(tab, "mkf")).all()
     assert mode_label_lines(tab) and not any("MKF" in line for line in mode_label_lines(tab))
     panel.color_modes.value = False
     pf_now = np.asarray(node(tab, "/filters/pf/cloud").batched_colors).reshape(-1, 3)
-    assert (pf_now == np.array(pf_colour)).all()
+    assert (pf_now == own_shades(tab, "pf")).all()
+    assert (own_shades(tab, "pf") == np.array(pf_colour)).all(axis=1).any()  # the heaviest
     assert not any(n.startswith("/ext/symmetrypanel/modes/") for n in names(tab))
+
+
+def own_shades(tab, slot: str) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """A filter's particles in its own colour, shaded by weight (what the scene draws)."""
+    f = next(f for f in tab.session.frame().filters if f.slot == slot)
+    return shaded(f.color, weight_glyphs(f.weights)[1])
 
 
 def mode_label_lines(tab) -> list[str]:  # type: ignore[no-untyped-def]

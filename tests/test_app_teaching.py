@@ -225,7 +225,7 @@ def test_the_legend_lists_what_is_drawn(browser: Browser) -> None:
     legend = controls.legend.content
     for words in ("true pose", "PF (200)", "MKF (50)", "mePFRNN", "beacon", "obstacle"):
         assert words in legend, words
-    assert "particle <b>size</b>" in legend and "<b>opacity</b>" in legend
+    assert "particle <b>size</b>" in legend and "<b>shade</b>" in legend
     assert "rgb(230, 126, 34)" in legend  # PF's own colour
     ghosts = next(p for p in tab.panels if type(p).__name__ == "SymmetryPanel").ghosts
     ghosts.value = True
@@ -280,7 +280,7 @@ def test_the_likelihood_heat_map_lights_up_the_truth(browser: Browser) -> None:
 
 def drawn_cloud(tab, kind: str) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
     cloud = node(tab, f"/filters/{kind}/cloud")
-    return np.array(cloud.batched_positions)[:, :2], np.array(cloud.batched_opacities)
+    return np.array(cloud.batched_positions)[:, :2], np.array(cloud.batched_colors, dtype=float)
 
 
 def test_phase_stepping_shows_predict_weight_and_resample(browser: Browser) -> None:
@@ -297,27 +297,27 @@ def test_phase_stepping_shows_predict_weight_and_resample(browser: Browser) -> N
     assert seen == [(1, "resample"), (2, "predict"), (2, "weight"), (2, "resample")]
     track = s.tracks["pf"]
     particles, weights = track.particles, track.weights
-    # resample (step 2): copies of step 2's particles, chosen by weight, all equally opaque.
-    positions, opacity = drawn_cloud(tab, "pf")
+    # resample (step 2): copies of step 2's particles, chosen by weight, all in one shade.
+    positions, shade = drawn_cloud(tab, "pf")
     ancestors = track.ancestors[2]
     assert (ancestors >= 0).all()
     np.testing.assert_allclose(positions, particles[1][ancestors, :2], atol=1e-5)
-    assert np.ptp(opacity) < 1e-6
+    assert np.ptp(shade, axis=0).max() == 0
     heavy = np.argsort(weights[1])[-5:]
     assert np.isin(heavy, ancestors).any()  # the heaviest survive ...
     assert len(np.unique(ancestors)) < len(ancestors)  # ... as copies, and some die
     assert "resample" in controls.phase_info.content
     # predict (step 3): those copies moved by the motion (plus a little noise), weights equal.
     controls.stepper.value = FORWARD
-    positions, opacity = drawn_cloud(tab, "pf")
+    positions, shade = drawn_cloud(tab, "pf")
     motion = s.trajectory.motions[0, 2, :2].numpy()
     assert np.abs(positions - (particles[1][ancestors, :2] + motion)).max() < 0.25
-    assert np.ptp(opacity) < 1e-6
+    assert np.ptp(shade, axis=0).max() == 0
     # weight (step 3): the filter's recorded cloud after the measurement.
     controls.stepper.value = FORWARD
-    positions, opacity = drawn_cloud(tab, "pf")
+    positions, shade = drawn_cloud(tab, "pf")
     np.testing.assert_allclose(positions, particles[2][:, :2], atol=1e-5)
-    assert np.ptp(opacity) > 0.1
+    assert np.ptp(shade, axis=0).max() > 10
     assert f"ESS <b>{track.ess[2]:.0f}</b>" in controls.weight_table.content
     # Back goes through the phases too; off shows whole steps again.
     controls.stepper.value = "◀ Back"

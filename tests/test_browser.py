@@ -171,7 +171,7 @@ def test_the_legend_explains_the_scene(chromium: Path, lab: Lab, tmp_path: Path)
         legend = page.locator("xpath=//*[normalize-space()='Legend']/ancestor::*[4]").first
         page.get_by_text("true pose").first.wait_for(timeout=10_000)
         text = page.inner_text("body")
-        for words in ("true pose", "PF (200)", "MKF (50)", "beacon", "obstacle", "opacity"):
+        for words in ("true pose", "PF (200)", "MKF (50)", "beacon", "obstacle", "shade"):
             assert words in text, words
         # Each filter's glyphs in its own colour, drawn in the page.
         fills = page.eval_on_selector_all(
@@ -387,21 +387,12 @@ def test_keyboard_shortcuts_step_play_and_drive(chromium: Path, lab: Lab, tmp_pa
         assert turned > 0.2  # 30 degrees to the left, give or take the motion noise
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="known, not fixed (issue 12): on the 2-core AVX2 AMD EPYC of 2026-12-21 this "
-    "sequence logged GL_INVALID_OPERATION (glDrawElementsInstanced: vertex shader input type "
-    "does not match the bound attribute) after the 200 -> 11 change in about 1 run of 3; "
-    "resizing the cloud in place instead made it 6 of 7, a fresh node name per cloud 1 of 7, "
-    "a constant 256 instances (the unused ones at scale 0) 6 of 7: it follows changes in how "
-    "many instances are drawn, which suggests the per-instance culling of viser's client "
-    "(InstancedMesh2). The Intel machine showed 0 of 15",
-)
 def test_a_pf_of_10_or_11_particles_draws_without_gl_errors(
     chromium: Path, lab: Lab, tmp_path: Path
 ) -> None:
-    # Issue 12 saw GL_INVALID_OPERATION in about one run of six with such tiny clouds (the
-    # cloud is re-created at each new size).
+    # Issue 12 saw GL_INVALID_OPERATION after such changes (1 run in 3 on the AMD machine):
+    # viser's client rebuilt the instanced mesh for every new per-instance opacity array and
+    # drew the disposed one in between; the clouds now shade by colour (scene.shaded).
     with open_page(chromium, lab, tmp_path / "profile", 1280, 720) as (page, tab, console):
         for count in (10, 11, 10, 200, 11):
             with tab.session.lock:
@@ -413,5 +404,5 @@ def test_a_pf_of_10_or_11_particles_draws_without_gl_errors(
             time.sleep(0.3)
         page.wait_for_function("() => /step\\s*16\\s*\\/\\s*100/.test(document.body.innerText)")
         time.sleep(1.0)
-        errors = [text for _, text in console if "GL_INVALID" in text]
+        errors = [text for _, text in console if "GL_INVALID" in text or "Invalid" in text]
         assert not errors, errors[:3]
