@@ -52,7 +52,7 @@ from mepfrnn.kinds import NEURAL_KINDS, display_name, title
 from mepfrnn.simulate import Trajectories
 from mepfrnn.specs import build_filter
 from mepfrnn.ssm import SimConfig
-from mepfrnn.train import read_metrics
+from mepfrnn.train import read_metrics, recipe_of
 from mepfrnn.world import World
 
 #: Neural filters of Table 1, in row order (shipped as ``checkpoints/<world>/<kind>/``).
@@ -188,6 +188,9 @@ class CheckpointSummary(BaseModel):
         None, description="the run's CPU budget (budget_minutes), over all resumes"
     )
     threads: int | None = Field(None, description="torch threads it trained on (None: default)")
+    recipe: str | None = Field(
+        None, description="fast, paper or custom (mepfrnn.train.recipe_of); None: older files"
+    )
     machines: list[str] = Field(
         default_factory=list,
         description=f"the machines its epochs ran on, in order ('{NOT_RECORDED}' for epochs "
@@ -284,6 +287,7 @@ def summarize_checkpoint(path: Path) -> CheckpointSummary:
         cpu_minutes=None if cpu is None else cpu / 60.0,
         cpu_budget_minutes=float(budget) if isinstance(budget, int | float) else None,
         threads=threads if isinstance(threads, int) else None,
+        recipe=recipe_of(manifest.train_config),
         machines=list(dict.fromkeys(line.machine or NOT_RECORDED for line in lines or [])),
         train_size=manifest.data.train,
         val_size=manifest.data.val,

@@ -140,6 +140,26 @@ FAST_RECIPE: dict[str, Any] = {
 }
 
 
+def recipe_of(train_config: dict[str, Any]) -> str:
+    """Which recipe a run's saved TrainConfig used: ``fast`` (every setting of
+    :data:`FAST_RECIPE` but the precision, which falls back to float32 where bfloat16 does not
+    pay), ``paper`` (those settings at TrainConfig's defaults, the paper's), else ``custom``."""
+
+    def uses(settings: dict[str, Any]) -> bool:
+        defaults = {key: TrainConfig.model_fields[key].default for key in settings}
+        return all(
+            train_config.get(key, defaults[key]) == value
+            for key, value in settings.items()
+            if key != "precision"
+        )
+
+    if uses(FAST_RECIPE):
+        return "fast"
+    if uses({key: TrainConfig.model_fields[key].default for key in FAST_RECIPE}):
+        return "paper"
+    return "custom"
+
+
 def schedule_fraction(config: TrainConfig, seconds: float) -> float:
     """How far through its schedule a run is, 0..1: CPU seconds against ``budget_minutes``, or
     wall seconds against ``minutes`` (no horizon: 0)."""

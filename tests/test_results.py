@@ -289,3 +289,18 @@ def test_checkpoint_table_shows_cpu_minutes_of_the_budget_and_machines(tmp_path:
     assert summary.cpu_budget_minutes == budget == 60 and summary.threads == threads == 1
     assert summary.machines == ["not recorded", "CPU A, 2 cores", "CPU B, 2 cores"]
     assert training_time(summary) == "57.6 of 60 CPU-min, 1 thread, 3 machines"
+
+
+def test_a_checkpoint_says_which_recipe_it_was_trained_with() -> None:
+    from mepfrnn.train import FAST_RECIPE, TrainConfig, recipe_of
+
+    paper = TrainConfig().model_dump()
+    assert recipe_of(paper) == "paper"
+    # older manifests have no schedule fields: the defaults, the paper's
+    older = {k: v for k, v in paper.items() if k not in ("lr_schedule", "warmup_steps")}
+    assert recipe_of(older) == "paper"
+    fast = {**paper, **FAST_RECIPE}
+    assert recipe_of(fast) == "fast"
+    assert recipe_of({**fast, "precision": "float32"}) == "fast"  # where bfloat16 does not pay
+    assert recipe_of({**fast, "lr": 1e-3}) == "custom"
+    assert recipe_of({**paper, "warmup_steps": 5}) == "custom"
