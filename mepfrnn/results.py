@@ -6,14 +6,16 @@
   the paper): the shipped checkpoint ``<checkpoints>/<world>/<kind>/`` of every kind in
   :data:`TABLE1_MODELS` and the classical PF (200) and MKF (50); MSE_c mean (std), FSE mean
   (std), trainable parameters, particles, parameter memory, ms per step (all from
-  :func:`mepfrnn.evaluate.evaluate_filter`) and the mean xy error at every step (for the plot).
+  :func:`mepfrnn.evaluate.evaluate_filter`), the mean xy error at every step (for the plot),
+  and on the first ``sweep_test_size`` of its runs the MSE_c (for the ratio to PF (10 000)) and
+  the mid-trajectory ESS.
 * **Table 2** on the first ``sweep_test_size`` of the *same* trajectories (10 000 particles are
   slow on a CPU): PF and MKF at 200/50 and at 10 000 particles, accuracy and time. The mePFRNN
-  variants are evaluated on that subset too (``table2_reference``), so that the goal "within 2x
-  of PF (10 000)" compares filters on the same trajectories.
+  variants are evaluated on that subset too (``table2_reference``: Table 2's "(for comparison)"
+  rows, and the ratio of result files older than the subset figure).
 * the shipped checkpoints' training summary (manifest and metrics log).
 
-:func:`check_goals` turns a :class:`WorldResults` into the accuracy goals of issue 6 with
+:func:`check_goals` turns a :class:`WorldResults` into the accuracy goals of issue 11 with
 met / missed and the numbers. :data:`PAPER_FIGURES` holds the paper's own figures where we have
 them (see :data:`PAPER_NOTE`). Results are pydantic models, saved as JSON per world so that the
 document can be re-rendered, or one world re-evaluated, without running everything again.

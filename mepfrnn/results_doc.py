@@ -54,7 +54,7 @@ FILES_DIR = "results"
 NEW_HEAD = """# Results
 
 The paper's Table 1 and Table 2 reproduced on every shipped world, the accuracy goals of
-issue 6, and the mean error against time of every filter. Everything between the
+issue 11, and the mean error against time of every filter. Everything between the
 `generated` markers below is written by `mepfrnn evaluate --all`; text outside them is written
 by hand and kept when the tables are regenerated.
 
