@@ -85,6 +85,21 @@ def block_mesh(blocked: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarr
     return quad(np.concatenate(quads, axis=0))
 
 
+def grid_lines(width: int, height: int, z: float = 0.0) -> np.ndarray:
+    """The unit grid of a ``width`` x ``height`` floor as line segments (N, 2, 3): one per
+    integer x from 0 to ``width`` and one per integer y from 0 to ``height``."""
+    xs = np.arange(width + 1, dtype=np.float32)
+    ys = np.arange(height + 1, dtype=np.float32)
+    vertical = np.stack(
+        [np.stack([xs, np.zeros_like(xs)], 1), np.stack([xs, np.full_like(xs, height)], 1)], 1
+    )
+    horizontal = np.stack(
+        [np.stack([np.zeros_like(ys), ys], 1), np.stack([np.full_like(ys, width), ys], 1)], 1
+    )
+    flat = np.concatenate([vertical, horizontal])
+    return np.concatenate([flat, np.full((*flat.shape[:2], 1), z, np.float32)], -1)
+
+
 def floor_mesh(width: float, height: float, z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     corners = np.array([[[0, 0, z], [width, 0, z], [width, height, z], [0, height, z]]])
     return quad(corners.astype(np.float32))

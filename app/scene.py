@@ -31,6 +31,7 @@ from mepfrnn.lab.geometry import (
     DIAMOND_VERTICES,
     block_mesh,
     floor_mesh,
+    grid_lines,
     polyline_segments,
     rectangle_outline,
     yaw_wxyz,
@@ -268,16 +269,12 @@ def add_floor(scene: viser.SceneApi, prefix: str, width: int, height: int) -> No
         receive_shadow=False,
         flat_shading=True,
     )
-    scene.add_grid(
+    scene.add_line_segments(
         f"{prefix}/grid",
-        width=width,
-        height=height,
-        cell_size=1.0,
-        section_size=1.0,
-        cell_color=GRID_COLOR,
-        section_color=GRID_COLOR,
-        shadow_opacity=0.0,
-        position=(width / 2, height / 2, 0.003),
+        grid_lines(width, height, z=0.003),
+        GRID_COLOR,
+        thickness=1.0,
+        thickness_units="screen",
     )
 
 

@@ -10,7 +10,8 @@
 * **Ambiguity**: per particle filter, the mass outside its heaviest mode, the entropy over modes
   and the number of modes now, and one of them against time for every enabled particle filter.
   The curves come from the recorded history in one vectorised call per batch of new steps and
-  are cached, so scrubbing and replays cost a lookup.
+  are cached, so scrubbing and replays cost a lookup; while steps come fast they are redrawn
+  at most every ``AMBIGUITY_INTERVAL_S`` (always once more after the last step).
 
 All the maths is in the library; this module only calls it and draws the result.
 """
@@ -35,6 +36,7 @@ from mepfrnn.lab.plots import _Chart, css
 from mepfrnn.lab.scene import WALL_HEIGHT, Style, shaded
 from mepfrnn.lab.session import FilterFrame, Frame
 from mepfrnn.lab.text import counted, noun_for
+from mepfrnn.lab.throttle import Throttle
 from mepfrnn.modes import DEFAULT_MAX_MODES, Modes, find_modes, mode_ambiguity, thin
 from mepfrnn.symmetry import Symmetry, twin_poses, world_symmetries
 from mepfrnn.world import World
@@ -67,6 +69,11 @@ MAX_LABELS, MIN_LABEL_MASS = 4, 0.05
 #: Modes closer than this share of the world's longer side share one label: about the width
 #: of a one-line label ("PF (200) 1: 62%") when the whole world is in view.
 LABEL_MERGE_SHARE = 1 / 12
+#: The ambiguity readout and plot are redrawn at most this often (seconds); a step in between
+#: is caught up, with the ones before it, in one call at the interval's end. Why: the figures
+#: cost about as much as all the filters' steps together, while 5 updates a second read as
+#: live (playback runs at up to 60 steps/s).
+AMBIGUITY_INTERVAL_S = 0.2
 #: The figures the plot can show: label -> (curve attribute, fixed y range or None).
 FIGURES: dict[str, tuple[str, tuple[float, float] | None]] = {
     "mass outside the heaviest mode": ("outside", (0.0, 1.0)),
@@ -277,6 +284,10 @@ class SymmetryPanel(Panel):
         self._labels: dict[str, viser.LabelHandle] = {}
         self._recolored: set[str] = set()
         self._curves: dict[str, AmbiguityCurve] = {}
+        self._closed = False
+        self._ambiguity_clock = Throttle(
+            lambda: self._callback(self._show_latest_ambiguity), AMBIGUITY_INTERVAL_S
+        )
         self._mode_kinds: dict[str, str] = {}
         self.modes_now: dict[str, Modes] = {}  # the modes drawn at the current step
         self._syncing = False
@@ -480,9 +491,23 @@ class SymmetryPanel(Panel):
             self.readout.content = "<i>Live ambiguity is off.</i>"
             self.plot.hide()
             return
+        if not self._ambiguity_clock.ready():
+            return  # shown with the latest step at the interval's end
         curves = self.curves(frame)
         self.readout.content = _readout_html(frame, curves)
         self.plot.update(frame, self.figure.value, curves)
+
+    def _show_latest_ambiguity(self) -> None:
+        session = self.ctx.session
+        if self._closed or session.world is None or session.trajectory is None:
+            return
+        frame = session.frame()
+        with self.ctx.atomic():
+            self._show_ambiguity(frame)
+
+    def close(self) -> None:
+        self._closed = True  # a deferred update already waiting for the lock draws nothing
+        self._ambiguity_clock.close()
 
     # --- GUI --------------------------------------------------------------------------------
 

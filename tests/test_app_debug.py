@@ -263,7 +263,10 @@ def test_ambiguity_readout_and_plot_follow_the_steps(browser: Browser) -> None:
     readouts = {}
     for t in (1, 30, 5):  # forward, then scrubbing back (cached)
         tab.controls.time.value = t
-        content = panel.readout.content
+        # Steps closer together than AMBIGUITY_INTERVAL_S are shown at the interval's end.
+        assert wait_for(lambda t=t: f"step <b>{t}</b>" in panel.readout.content)
+        with tab.session.lock:  # the deferred update holds it until readout and plot are set
+            content = panel.readout.content
         readouts[t] = content
         assert f"step <b>{t}</b>" in content
         rows = readout_rows(content)
@@ -291,7 +294,24 @@ def test_ambiguity_readout_and_plot_follow_the_steps(browser: Browser) -> None:
     panel.figure.value = "entropy over modes (nats)"
     pf = tab.session.tracks["pf"]
     curve = ambiguity(torch.from_numpy(pf.particles[:5]), torch.from_numpy(pf.weights[:5]))
-    np.testing.assert_allclose(panel.plot.handle.data[1], curve.entropy.numpy(), atol=1e-5)
+    entropy = curve.entropy.numpy()
+    assert wait_for(lambda: np.allclose(panel.plot.handle.data[1], entropy, atol=1e-5))
+
+
+def test_fast_steps_redraw_the_ambiguity_less_often_and_end_on_the_last_step(
+    browser: Browser,
+) -> None:
+    tab, panel = browser.tab, symmetry_panel(browser)
+    clock = panel._ambiguity_clock
+    skipped = clock.skipped
+    for _ in range(20):  # far faster than AMBIGUITY_INTERVAL_S apart
+        tab.session.step(+1)
+    assert clock.skipped > skipped  # most of the 20 were not drawn one by one...
+    last = tab.session.time
+    assert wait_for(lambda: f"step <b>{last}</b>" in panel.readout.content)  # ...but the last is
+    with tab.session.lock:
+        assert all(len(series) == last for series in panel.plot.handle.data)
+    assert not clock.pending
 
 
 # --- failures -------------------------------------------------------------------------------
