@@ -11,7 +11,13 @@ Three figures, each printed on its own line:
   neural kind with a checkpoint of the world; prefetch off, so every step runs every filter,
   is drawn, serialised and sent to the browser), the browser's rendering included: the run
   ends when the page shows the last step;
-* ``live, PF 100 000``: the same with the PF at 100 000 particles.
+* ``live, PF 100 000``: the same with the PF at 100 000 particles;
+* ``connected`` and ``tab built``, parts of ``first step``: seconds from ``page.goto`` to the
+  page's websocket reaching the server (viser's client has loaded), and to the server having
+  built the tab (GUI, filters, the first step drawn and sent, the extension panels);
+* ``empty viser page``: the floor under ``first step`` on this machine, measured in the same
+  run and browser (after the lab, so with the browser warm): seconds from ``page.goto`` to a
+  bare viser server's page showing one line of text that it sends on connect.
 
     .venv/bin/python benchmarks/bench_browser.py [--world world27] [--steps 60] [--json]
 
@@ -59,6 +65,22 @@ def _live(page, tab, steps: int) -> float:  # type: ignore[no-untyped-def]
     return steps / (time.perf_counter() - start)
 
 
+def _empty_page(context) -> float:  # type: ignore[no-untyped-def]
+    """Seconds until a bare viser server's page shows the one line it sends on connect."""
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    server.on_client_connect(lambda client: client.gui.add_markdown("step 1 / 1"))
+    try:
+        page = context.new_page()
+        start = time.perf_counter()
+        page.goto(f"http://127.0.0.1:{server.get_port()}/", timeout=120_000)
+        _shows_step(page, 1, 1)
+        return time.perf_counter() - start
+    finally:
+        server.stop()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--world", default="world27")
@@ -93,9 +115,13 @@ def main() -> None:
                 # As ``mepfrnn serve``, which prints the address once the server is warm.
                 lab.warm.wait(120)
                 results["server_warm_up_s"] = time.perf_counter() - started
+                connected: list[float] = []
+                lab.server.on_client_connect(lambda _: connected.append(time.perf_counter()))
                 start = time.perf_counter()
                 page.goto(f"http://127.0.0.1:{lab.port}/", timeout=120_000)
-                wait_for(lambda: lab.tabs, timeout=120)
+                wait_for(lambda: lab.tabs, timeout=120, interval=0.005)
+                results["tab_built_s"] = time.perf_counter() - start
+                results["connected_s"] = connected[0] - start
                 tab = next(iter(lab.tabs.values()))
                 _shows_step(page, 1, tab.session.steps)
                 results["first_step_s"] = time.perf_counter() - start
@@ -104,6 +130,8 @@ def main() -> None:
                 with tab.session.lock:
                     tab.controls.slots["pf"].particles.value = 100_000
                 results["live_pf100k_steps_per_s"] = _live(page, tab, args.steps)
+                page.close()
+                results["empty_viser_page_s"] = _empty_page(context)
                 context.close()
         finally:
             lab.stop()
@@ -112,7 +140,12 @@ def main() -> None:
         return
     print(f"filters on {args.world}: {', '.join(names)}")
     print(f"server warm {results['server_warm_up_s']:.2f} s after it started")
-    print(f"first step {results['first_step_s']:.2f} s after page load (target <= 2 s)")
+    print(
+        f"first step {results['first_step_s']:.2f} s after page load (target <= 2 s; "
+        f"connected after {results['connected_s']:.2f} s, tab built after "
+        f"{results['tab_built_s']:.2f} s; an empty viser page shows its "
+        f"text after {results['empty_viser_page_s']:.2f} s)"
+    )
     print(f"live {results['live_steps_per_s']:.1f} steps/s (target >= 30)")
     print(f"live, PF 100 000: {results['live_pf100k_steps_per_s']:.1f} steps/s (target >= 10)")
 
