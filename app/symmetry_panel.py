@@ -493,6 +493,9 @@ class SymmetryPanel(Panel):
             return
         if not self._ambiguity_clock.ready():
             return  # shown with the latest step at the interval's end
+        self._draw_ambiguity(frame)
+
+    def _draw_ambiguity(self, frame: Frame) -> None:
         curves = self.curves(frame)
         self.readout.content = _readout_html(frame, curves)
         self.plot.update(frame, self.figure.value, curves)
@@ -502,8 +505,10 @@ class SymmetryPanel(Panel):
         if self._closed or session.world is None or session.trajectory is None:
             return
         frame = session.frame()
+        if not self.live.value:
+            return
         with self.ctx.atomic():
-            self._show_ambiguity(frame)
+            self._draw_ambiguity(frame)  # the throttle's own run: not asked again
 
     def close(self) -> None:
         self._closed = True  # a deferred update already waiting for the lock draws nothing

@@ -16,7 +16,8 @@ class Throttle:
     the clock); False means a run came less than ``interval`` ago, so the work is skipped
     and ``run_later`` is scheduled for the interval's end (calls in between merge into that
     one). ``run_later`` runs on a timer thread and should redo the work for the state as it
-    is then (the latest step), under whatever lock that state needs.
+    is then (the latest step), under whatever lock that state needs, without asking
+    :meth:`ready` again (a timer may fire a hair early, and the run would be put off).
     """
 
     def __init__(self, run_later: Callable[[], None], interval: float) -> None:
@@ -47,6 +48,7 @@ class Throttle:
     def _fire(self) -> None:
         with self._lock:
             self._timer = None
+            self._last = time.monotonic()  # the deferred run counts as this interval's run
         self.run_later()
 
     @property

@@ -308,10 +308,12 @@ def test_fast_steps_redraw_the_ambiguity_less_often_and_end_on_the_last_step(
         tab.session.step(+1)
     assert clock.skipped > skipped  # most of the 20 were not drawn one by one...
     last = tab.session.time
+    # A GUI callback of the last step may ask once more after the deferred run has drawn, so
+    # wait for the throttle to go quiet, then check the figures show the last step.
+    assert wait_for(lambda: not clock.pending)
     assert wait_for(lambda: f"step <b>{last}</b>" in panel.readout.content)  # ...but the last is
     with tab.session.lock:
         assert all(len(series) == last for series in panel.plot.handle.data)
-    assert not clock.pending
 
 
 # --- failures -------------------------------------------------------------------------------

@@ -28,7 +28,11 @@ def test_calls_within_the_interval_merge_into_one_deferred_run() -> None:
     assert wait_for(lambda: not clock.pending)
     time.sleep(0.1)
     assert len(runs) == 1 and runs[0] - start >= 0.3 - 0.01
-    assert clock.ready()  # the interval since the first run has passed
+    # The deferred run counts as its interval's run: a call soon after it waits again.
+    assert not clock.ready() and clock.pending
+    clock.close()
+    time.sleep(0.35)
+    assert clock.ready()  # a full interval after the deferred run
 
 
 def test_close_cancels_the_deferred_run() -> None:
