@@ -180,14 +180,14 @@ class CheckpointChoice:
     world_name: str
     val_mse_c: float | None
 
-    def label(self, root: Path, world: World | None = None) -> str:
-        """``<dir> · MSE_c 0.123`` (and the world it was trained on when that differs)."""
-        try:
-            where = str(self.path.relative_to(root))
-        except ValueError:  # a read-only root (the shipped checkpoints): below its folder
-            parts = self.path.parts
-            top = max((i for i, p in enumerate(parts) if p == "checkpoints"), default=None)
-            where = "/".join(parts[top + 1 :]) if top is not None else self.path.name
+    def label(self, roots: tuple[Path, ...], world: World | None = None) -> str:
+        """``<dir> · MSE_c 0.123`` (and the world it was trained on when that differs), the
+        folder relative to the first of the catalog's ``roots`` that holds it."""
+        where = self.path.name
+        for root in roots:
+            if self.path.is_relative_to(root):
+                where = self.path.relative_to(root).as_posix()
+                break
         score = "" if self.val_mse_c is None else f" · MSE_c {self.val_mse_c:.3f}"
         other = (
             f" · trained on {self.world_name}"
@@ -218,9 +218,13 @@ class CheckpointCatalog:
     def __init__(self, root: Path, read_only: tuple[Path, ...] = ()) -> None:
         #: Where the lab's training jobs write (the user's folder).
         self.root = Path(root)
-        #: Further folders whose checkpoints are listed but never written (the shipped ones).
+        #: Further folders whose checkpoints are listed but never written (the shipped ones);
+        #: one inside the root (a clone's checkpoints/equal-budget/) is listed with the root.
+        mine = self.root.resolve()
         self.read_only = tuple(
-            Path(p) for p in read_only if Path(p).resolve() != self.root.resolve()
+            Path(p)
+            for p in read_only
+            if mine != Path(p).resolve() and mine not in Path(p).resolve().parents
         )
         self._lock = threading.Lock()
         self._stamp: tuple[Any, ...] | None = None

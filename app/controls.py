@@ -499,7 +499,7 @@ class LabControls:
     def sync_slots(self) -> None:
         with self.session.lock:
             syncing, self._syncing = self._syncing, True
-            root = self.ctx.catalogs.checkpoints.root
+            roots = self.ctx.catalogs.checkpoints.roots()
             try:
                 for kind, w in self.slots.items():
                     slot = self.session.slots[kind]
@@ -508,7 +508,7 @@ class LabControls:
                         w.particles.value = slot.particles
                     if w.checkpoint is not None:
                         choices = self.session.checkpoint_choices(kind)
-                        w.paths = {c.label(root, self.session.world): c.path for c in choices}
+                        w.paths = {c.label(roots, self.session.world): c.path for c in choices}
                         labels = tuple(w.paths) or (NO_CHECKPOINT,)
                         if choices and self.session.native_checkpoint(kind) is None:
                             labels = (NO_NATIVE, *labels)  # others only on explicit choice

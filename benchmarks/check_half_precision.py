@@ -1,10 +1,11 @@
 """Does storing a checkpoint's parameters in float16 change its accuracy? (issue 6)
 
-HeavyGRU, the biggest model, is shipped with float16 parameters (``recipes/cpu.json``). This
-takes the float32 parameters of a trained model, evaluates it, rounds its parameters to float16
-and back (exactly what ``save_checkpoint`` with ``dtype="float16"`` then ``load_checkpoint``
-do; buffers stay float32), and evaluates again on the same test trajectories with the same
-sampling seed. It prints both MSE_c and their difference relative to the standard error of the
+HeavyGRU, the biggest model, is shipped with float16 parameters
+(``recipes/equal-budget.json``). This takes the float32 parameters of a trained model, evaluates
+it, rounds its parameters to float16 and back (exactly what ``save_checkpoint`` with
+``dtype="float16"`` then ``load_checkpoint`` do; buffers stay float32), and evaluates again on
+the same test trajectories with the same sampling seed. It prints both MSE_c and their
+difference relative to the standard error of the
 mean MSE_c (std / sqrt(n)) and to the paired standard error.
 
 The float32 parameters come from the run's ``last.pt`` (the training state after its last
@@ -13,7 +14,8 @@ of the best epoch, the stored float16 ``weights.pt`` must equal the rounding: th
 too.
 
     .venv/bin/python benchmarks/check_half_precision.py                            # world10
-    .venv/bin/python benchmarks/check_half_precision.py --checkpoint checkpoints/world27/heavygru
+    .venv/bin/python benchmarks/check_half_precision.py \
+        --checkpoint checkpoints/equal-budget/world27/heavygru
 """
 
 from __future__ import annotations
@@ -83,7 +85,8 @@ def errors(model: NeuralModel, data: Trajectories, seed: int, batch: int = 500) 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", type=Path, default=Path("checkpoints/world10/heavygru"))
+    default = Path("checkpoints/equal-budget/world10/heavygru")
+    parser.add_argument("--checkpoint", type=Path, default=default)
     parser.add_argument("--trajectories", type=int, default=500, help="test trajectories")
     parser.add_argument("--seed", type=int, default=0, help="the models' sampling seed")
     parser.add_argument("--data-dir", type=Path, default=DATA_DIR)

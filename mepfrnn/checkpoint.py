@@ -152,7 +152,7 @@ class CheckpointInfo:
 
     @property
     def label(self) -> str:
-        """Text for a dropdown: ``mepfrnn · world10 · MSE_c 0.123 (checkpoints/world10/...)``."""
+        """Text for a dropdown: ``mepfrnn · world10 · MSE_c 0.123 (equal-budget/world10/...)``."""
         if self.error:
             return f"{self.path} (unusable: {self.error})"
         return f"{self.kind} · {self.world_name} · MSE_c {self.val_mse_c:.3g} ({self.path})"

@@ -2,8 +2,10 @@
 
 **Read (shipped, read-only).** The worlds, recipes and checkpoints that come with mepfrnn:
 in an installed wheel they are package data under ``mepfrnn/shipped/`` (found through
-:mod:`importlib.resources`); in a clone of the repository they are its top-level ``worlds/``,
-``recipes/`` and ``checkpoints/`` folders. :func:`shipped` gives either.
+:mod:`importlib.resources`); in a clone of the repository they are its top-level ``worlds/``
+and ``recipes/`` folders and ``checkpoints/equal-budget/`` (the runs of
+``recipes/equal-budget.json``, trained where they lie so that ``--resume`` continues them).
+:func:`shipped` gives either.
 
 **Write (yours).** Everything mepfrnn makes (simulated data, results, training runs, new
 checkpoints, imported or uploaded worlds, lab job logs) goes under the *work root*, the current
@@ -11,8 +13,8 @@ folder: the defaults are relative (``data/``, ``results/``, ``runs/``, ``checkpo
 ``worlds/``) and every command takes options to put them elsewhere. Change the root by running
 from another folder. Never inside the installed package: :func:`work_root` refuses it.
 
-In a clone run from its own folder the two coincide (``./worlds`` is both), which is how the
-repository has always worked.
+In a clone run from its own folder the two coincide (``./worlds`` is both; the shipped
+checkpoints lie inside ``./checkpoints``), which is how the repository has always worked.
 """
 
 from __future__ import annotations
@@ -28,6 +30,12 @@ Shipped = Literal["worlds", "recipes", "checkpoints"]
 #: The installed package's folder (mepfrnn/), and the repository around it in a clone.
 PACKAGE_DIR = Path(__file__).resolve().parent
 REPO_DIR = PACKAGE_DIR.parent
+#: Where a clone keeps each shipped folder (the wheel maps them so in pyproject.toml).
+IN_CLONE: dict[str, Path] = {
+    "worlds": Path("worlds"),
+    "recipes": Path("recipes"),
+    "checkpoints": Path("checkpoints") / "equal-budget",
+}
 
 
 def shipped(name: Shipped) -> Path:
@@ -35,7 +43,7 @@ def shipped(name: Shipped) -> Path:
     data = importlib.resources.files("mepfrnn") / "shipped" / name
     if isinstance(data, Path) and data.is_dir():  # installed on a file system (pip's way)
         return data
-    return REPO_DIR / name  # a clone of the repository (or an editable install of one)
+    return REPO_DIR / IN_CLONE[name]  # a clone of the repository (or an editable install of one)
 
 
 def is_installed() -> bool:
@@ -62,6 +70,9 @@ def work_path(*parts: str) -> Path:
 
 def user_or_shipped(name: Shipped) -> Path:
     """The work root's ``name`` folder when it exists, else the shipped one: what commands read
-    by default (your own checkpoints when you have them, the shipped ones otherwise)."""
+    by default (your own checkpoints when you have them, the shipped ones otherwise). A
+    clone's own folder holds the shipped one, so there it is the shipped one."""
     mine = work_path(name)
-    return mine if mine.is_dir() else shipped(name)
+    if mine.is_dir() and mine.resolve() != (REPO_DIR / name).resolve():
+        return mine
+    return shipped(name)

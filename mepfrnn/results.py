@@ -57,7 +57,7 @@ from mepfrnn.ssm import SimConfig
 from mepfrnn.train import read_metrics, recipe_of
 from mepfrnn.world import World
 
-#: Neural filters of Table 1, in row order (shipped as ``checkpoints/<world>/<kind>/``).
+#: Neural filters of Table 1, in row order (shipped: ``checkpoints/equal-budget/<world>/<kind>/``).
 TABLE1_MODELS = NEURAL_KINDS
 #: Classical filters of Table 1.
 TABLE1_CLASSICAL = ("pf:200", "mkf:50")

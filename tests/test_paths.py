@@ -15,8 +15,17 @@ from mepfrnn.world import get_world, world_from_json
 
 
 def test_shipped_folders_in_a_clone_are_the_top_level_ones() -> None:
-    for name in ("worlds", "recipes", "checkpoints"):
+    for name in ("worlds", "recipes"):
         assert shipped(name) == REPO_DIR / name and shipped(name).is_dir()
+    # The shipped checkpoints are the equal-budget runs, trained where they lie.
+    assert shipped("checkpoints") == REPO_DIR / "checkpoints" / "equal-budget"
+    assert (shipped("checkpoints") / "world10" / "mepfrnn" / "manifest.json").is_file()
+
+
+def test_a_clones_own_folder_reads_the_shipped_checkpoints(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(REPO_DIR)  # ./checkpoints is the repository's, which holds the shipped ones
+    assert user_or_shipped("checkpoints") == shipped("checkpoints")
+    assert user_or_shipped("worlds") == shipped("worlds")
 
 
 def test_shipped_names_resolve_from_an_empty_folder(
@@ -26,7 +35,8 @@ def test_shipped_names_resolve_from_an_empty_folder(
     assert checkpoint_path("world10/mepfrnn") == shipped("checkpoints") / "world10" / "mepfrnn"
     assert checkpoint_path("checkpoints/world10/mepfrnn").is_dir()
     assert checkpoint_path("nowhere/at/all") == Path("nowhere/at/all")  # left for the error
-    assert load_recipe(Path("cpu.json")).runs and load_recipe(Path("recipes/cpu")).runs
+    assert load_recipe(Path("equal-budget.json")).runs
+    assert load_recipe(Path("recipes/equal-budget")).runs
     assert user_or_shipped("checkpoints") == shipped("checkpoints")
     (tmp_path / "checkpoints").mkdir()
     assert user_or_shipped("checkpoints") == Path("checkpoints")
@@ -53,5 +63,5 @@ def test_lab_catalogs_list_read_only_folders_but_write_to_yours(tmp_path: Path) 
     assert not (shipped("worlds") / "upload.json").exists()
     checkpoints = CheckpointCatalog(tmp_path / "ckpt", read_only=(shipped("checkpoints"),))
     choices = checkpoints.for_world(get_world("world10"), "mepfrnn")
-    labels = [c.label(checkpoints.root) for c in choices]
+    labels = [c.label(checkpoints.roots()) for c in choices]
     assert any(label.startswith("world10/mepfrnn ") for label in labels), labels

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from mepfrnn.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
-SHIPPED_CHECKPOINT = REPO / "checkpoints" / "world10" / "mepfrnn"
+SHIPPED_CHECKPOINT = REPO / "checkpoints" / "equal-budget" / "world10" / "mepfrnn"
 
 #: Bounded so the four properties together run in well under a minute on two cores.
 SETTINGS = settings(

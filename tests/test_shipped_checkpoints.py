@@ -1,4 +1,5 @@
-"""The shipped checkpoints (checkpoints/<world>/<model>/): all 20 are there, each loads through
+"""The shipped checkpoints (the equal-budget runs, checkpoints/equal-budget/<world>/<model>/ in
+a clone): all 24 are there, each loads through
 the Filter interface, runs 100 steps on its world, and reproduces its manifest's validation MSE_c.
 
 Validation in training (``mepfrnn.train.validate``) seeds the model's sampling with the
@@ -22,14 +23,15 @@ import torch
 from mepfrnn.checkpoint import CheckpointInfo, find_checkpoints, read_manifest
 from mepfrnn.data import load_or_simulate
 from mepfrnn.metrics import mse_c
+from mepfrnn.paths import shipped
 from mepfrnn.specs import build_filter
 from mepfrnn.world import get_world
 
 REPO = Path(__file__).resolve().parents[1]
-CHECKPOINTS = REPO / "checkpoints"
+CHECKPOINTS = shipped("checkpoints")
 DATA_DIR = REPO / "data"
 WORLDS = ("world10", "world18", "world27", "labyrinth")
-MODELS = ("mepfrnn", "mepfrnn-w", "pfrnn", "heavygru", "ensemblegru")
+MODELS = ("mepfrnn", "mepfrnn-w", "mepfrnn-s", "pfrnn", "heavygru", "ensemblegru")
 VAL_TRAJECTORIES = 200
 SLACK = 0.01  # relative, for BLAS / platform differences
 STEPS = 100

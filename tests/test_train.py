@@ -323,12 +323,20 @@ def test_recipe_is_validated_before_anything_trains(tmp_path: Path, tiny_kinds, 
     assert "field 'runs'" in capsys.readouterr().err
 
 
-def test_shipped_cpu_recipe_is_valid() -> None:
-    recipe = load_recipe(ROOT / "recipes" / "cpu.json")
+def test_shipped_recipe_names_exactly_the_shipped_checkpoints() -> None:
+    recipe = load_recipe(ROOT / "recipes" / "equal-budget.json")
     pairs = {(run.world, run.model) for run in recipe.runs}
     worlds = {"world10", "world18", "world27", "labyrinth"}
-    kinds = {"mepfrnn", "mepfrnn-w", "pfrnn", "heavygru", "ensemblegru"}
+    kinds = {"mepfrnn", "mepfrnn-w", "mepfrnn-s", "pfrnn", "heavygru", "ensemblegru"}
     assert pairs == {(w, k) for w in worlds for k in kinds}
+    shipped = ROOT / "checkpoints" / "equal-budget"
+    outs = {ROOT / str(run.out) for run in recipe.runs}
+    assert outs == {shipped / w / k for w, k in pairs}
+    assert {p.parent for p in shipped.glob("*/*/manifest.json")} == outs
+    budgets: dict[str, set[float]] = {}
+    for run in recipe.runs:  # equal budgets: one per world
+        budgets.setdefault(run.world, set()).add((run.model_extra or {})["budget_minutes"])
+    assert all(len(b) == 1 for b in budgets.values()), budgets
     for run in recipe.runs:
         get_world(run.world)
         make_config(merge(recipe.defaults, run.model_extra or {}), f"{run.world}/{run.model}")

@@ -223,7 +223,8 @@ class Recipe(BaseModel):
 
 def load_recipe(path: Path) -> Recipe:
     """A recipe from JSON: an object with ``runs`` (and ``defaults``), or just the list; a
-    name that is not a file here may be a shipped recipe (``cpu.json`` or ``recipes/cpu``)."""
+    name that is not a file here may be a shipped recipe (``equal-budget.json`` or
+    ``recipes/equal-budget``)."""
     if not path.is_file() and not path.is_absolute():
         name = path.name if path.suffix else f"{path.name}.json"
         if (shipped("recipes") / name).is_file():
