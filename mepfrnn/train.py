@@ -718,7 +718,7 @@ def _train_locked(
         return wall or (cpu_budget is not None and clock.cpu() >= cpu_budget)
 
     spent_before = cpu_budget is not None and clock.cpu0 >= cpu_budget
-    stop_reason: StopReason = "epochs" if epoch >= config.epochs else "budget"
+    stopped = False
     step_times: list[float] = []  # this invocation's optimizer steps (warm-up report)
     first_epoch = True
     while epoch < config.epochs and not spent_before:
@@ -736,7 +736,7 @@ def _train_locked(
             progress,
         )
         if done.stopped:
-            stop_reason = "signal"
+            stopped = True
             break
         val_mse, val_fse = validate(model, val_data, config.val_batch_size, config.seed)
         epoch += 1
@@ -780,8 +780,12 @@ def _train_locked(
         if on_epoch is not None:
             on_epoch(line)
         if reason == "budget":
-            stop_reason = "budget"
             break
+    # Why the loop ended: a signal, all epochs run (also when a budget was given but not
+    # spent), or else the budget.
+    stop_reason: StopReason = (
+        "signal" if stopped else "epochs" if epoch >= config.epochs else "budget"
+    )
     return TrainResult(out_dir, epoch, best, stop_reason, clock.wall())
 
 

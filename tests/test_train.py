@@ -132,6 +132,14 @@ def test_an_existing_run_is_never_overwritten_by_accident(tmp_path: Path, tiny_k
     assert read_manifest(out).kind == "tinymap" and len(metrics(out)) == 1
 
 
+def test_a_run_that_reaches_its_epochs_within_its_budget_says_epochs(
+    tmp_path: Path, tiny_kinds
+) -> None:
+    cfg = config(tmp_path, epochs=2, minutes=60.0, budget_minutes=60.0)
+    result = train(tiny.tiny_world(), "tiny", cfg, tmp_path / "run")
+    assert result.stop_reason == "epochs" and result.epochs == 2
+
+
 def test_time_budget_cuts_the_epoch_and_finishes_it(tmp_path: Path, tiny_kinds) -> None:
     out = tmp_path / "run"
     cfg = config(tmp_path, epochs=100, minutes=1e-9)
