@@ -35,10 +35,10 @@ from mepfrnn.lab.panels import Panel, register_panel
 from mepfrnn.lab.plots import _Chart, css
 from mepfrnn.lab.scene import WALL_HEIGHT, Style, shaded
 from mepfrnn.lab.session import FilterFrame, Frame
-from mepfrnn.lab.text import counted, noun_for
 from mepfrnn.lab.throttle import Throttle
 from mepfrnn.modes import DEFAULT_MAX_MODES, Modes, find_modes, mode_ambiguity, thin
 from mepfrnn.symmetry import Symmetry, twin_poses, world_symmetries
+from mepfrnn.text import counted, noun_for
 from mepfrnn.world import World
 
 #: Mode colours by mass rank (heaviest first); modes past the palette are grey. Hues no filter

@@ -25,8 +25,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.kinds import title
-from mepfrnn.lab.text import counted
 from mepfrnn.paths import REPO_DIR, is_installed
+from mepfrnn.text import counted
 from mepfrnn.train import EpochMetrics
 
 

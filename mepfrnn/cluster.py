@@ -28,6 +28,7 @@ from filelock import FileLock, Timeout
 
 from mepfrnn.atomic import atomic_write
 from mepfrnn.errors import MepfrnnError
+from mepfrnn.text import counted
 from mepfrnn.train import LOCK_NAME, RUN_FILES, TrainConfig, train
 from mepfrnn.world import World, world_from_json
 
@@ -165,7 +166,7 @@ def run_on_ray(runs: Sequence[RayRun], address: str | None) -> list[RayOutcome]:
         best = "none" if outcome.best_val_mse_c is None else f"{outcome.best_val_mse_c:.4g}"
         print(
             f"done on Ray ({outcome.stop_reason}): {run.kind} on {run.world.name}, "
-            f"{outcome.epochs} epochs, best val MSE_c {best}, in {run.out}",
+            f"{counted(outcome.epochs, 'epoch')}, best val MSE_c {best}, in {run.out}",
             flush=True,
         )
     return outcomes

@@ -588,7 +588,7 @@ def test_drawn_estimates_are_the_current_steps(browser: Browser) -> None:
 
 def test_counts_use_the_right_noun_form() -> None:
     from mepfrnn.lab.symmetry_panel import _twin_text
-    from mepfrnn.lab.text import counted
+    from mepfrnn.text import counted
 
     assert [counted(n, "epoch") for n in (0, 1, 2)] == ["0 epochs", "1 epoch", "2 epochs"]
     assert counted(1, "symmetry") == "1 symmetry" and counted(4, "symmetry") == "4 symmetries"

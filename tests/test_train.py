@@ -211,12 +211,13 @@ def test_cli_trains_refuses_existing_dir_and_resumes(tmp_path: Path, tiny_kinds,
     out = tmp_path / "run"
     assert main(cli_args(tmp_path, out, "--epochs", "1", "--grad-clip", "none")) == 0
     assert read_run(out).train_config["grad_clip"] is None
-    capsys.readouterr()
+    assert "done (epochs): 1 epoch, best val MSE_c" in capsys.readouterr().out
     assert main(cli_args(tmp_path, out, "--epochs", "1")) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "already holds a training run" in err
     assert main(cli_args(tmp_path, out, "--epochs", "3", "--resume")) == 0
     assert [line["epoch"] for line in metrics(out)] == [1, 2, 3]
+    assert "done (epochs): 3 epochs, best val MSE_c" in capsys.readouterr().out
     # --resume needs only --out; the saved config is kept, with new flags on top.
     assert main(["train", "--out", str(out), "--resume", "--epochs", "4", "--quiet"]) == 0
     assert read_run(out).epoch == 4 and read_run(out).train_config["grad_clip"] is None

@@ -37,6 +37,7 @@ from mepfrnn.models.base import bfloat16_pays
 from mepfrnn.paths import shipped
 from mepfrnn.progress import Bars
 from mepfrnn.ssm import SimConfig
+from mepfrnn.text import counted
 from mepfrnn.train import (
     FAST_RECIPE,
     LAST_NAME,
@@ -387,14 +388,16 @@ def run_jobs(jobs: list[Job], args: argparse.Namespace) -> int:
                 return 0
             if result.stop_reason == "budget" and not is_complete(job):
                 # --minutes cut this invocation short of the run's CPU budget: not done
+                epochs = counted(result.epochs, "epoch")
                 print(
-                    f"paused at the --minutes limit: {result.epochs} epochs, {summary}, in "
-                    f"{job.out} (--resume continues it)",
+                    f"paused at the --minutes limit: {epochs}, {summary}, in {job.out} "
+                    "(--resume continues it)",
                     flush=True,
                 )
                 continue
+            epochs = counted(result.epochs, "epoch")
             print(
-                f"done ({result.stop_reason}): {result.epochs} epochs, {summary}, in {job.out}",
+                f"done ({result.stop_reason}): {epochs}, {summary}, in {job.out}",
                 flush=True,
             )
     return 0

@@ -1,4 +1,5 @@
-"""Small wording helpers for what the lab writes: counts with the right noun form."""
+"""Small wording helpers for what the lab and the command line write: counts with the right
+noun form."""
 
 from __future__ import annotations
 
