@@ -23,10 +23,14 @@ MINUTES = (5, 15, 30)
 DEFAULT_BUDGET = 5  # the budget of recipes/ablation-<world>.json
 
 
+def budget_suffix(budget: int) -> str:
+    """What the names of a ``budget``'s recipe and outputs add: nothing for the default."""
+    return "" if budget == DEFAULT_BUDGET else f"-{budget}"
+
+
 def recipe_path(world: str, budget: int) -> Path:
     """The ablation recipe of ``world`` whose runs have ``budget`` CPU-minutes each."""
-    suffix = "" if budget == DEFAULT_BUDGET else f"-{budget}"
-    return Path("recipes") / f"ablation-{world}{suffix}.json"
+    return Path("recipes") / f"ablation-{world}{budget_suffix(budget)}.json"
 
 
 def main() -> None:
@@ -35,7 +39,6 @@ def main() -> None:
     parser.add_argument("--budget", type=int, default=DEFAULT_BUDGET, help="CPU-minutes per run")
     parser.add_argument("--out", type=Path, help="write <world>-ablation[-budget].csv/.png here")
     args = parser.parse_args()
-    suffix = "" if args.budget == DEFAULT_BUDGET else f"-{args.budget}"
     print("| world | variant | " + " | ".join(f"{m} min" for m in MINUTES) + " | epochs |")
     print("| --- | --- | " + " | ".join("---:" for _ in MINUTES) + " | ---: |")
     for world in args.worlds:
@@ -54,7 +57,7 @@ def main() -> None:
                 cells.append("-" if best is None else f"{best:.2f}")
             print(f"| {world} | {c.label} | " + " | ".join(cells) + f" | {c.epochs[-1]} |")
         if args.out and curves:
-            stem = f"{world}-ablation{suffix}"
+            stem = f"{world}-ablation{budget_suffix(args.budget)}"
             atomic_write_text(args.out / f"{stem}.csv", curves_csv(curves))
             title = f"{world}: fast-recipe ablation, {args.budget} CPU-minutes per run"
             plot_curves(curves, args.out / f"{stem}.png", title)

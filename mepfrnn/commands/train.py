@@ -379,6 +379,7 @@ def run_jobs(jobs: list[Job], args: argparse.Namespace) -> int:
                 continue
             best = result.best
             summary = f"best val MSE_c {best.val_mse_c:.4g} (epoch {best.epoch})" if best else ""
+            epochs = counted(result.epochs, "epoch")
             if result.stop_reason == "signal":
                 if best is None:
                     raise MepfrnnError(
@@ -388,14 +389,12 @@ def run_jobs(jobs: list[Job], args: argparse.Namespace) -> int:
                 return 0
             if result.stop_reason == "budget" and not is_complete(job):
                 # --minutes cut this invocation short of the run's CPU budget: not done
-                epochs = counted(result.epochs, "epoch")
                 print(
                     f"paused at the --minutes limit: {epochs}, {summary}, in {job.out} "
                     "(--resume continues it)",
                     flush=True,
                 )
                 continue
-            epochs = counted(result.epochs, "epoch")
             print(
                 f"done ({result.stop_reason}): {epochs}, {summary}, in {job.out}",
                 flush=True,
