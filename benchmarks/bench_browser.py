@@ -10,7 +10,9 @@ Three figures, each printed on its own line:
 * ``live``: steps per second stepping 1..N with every filter on (PF 200, MKF 50 and each
   neural kind with a checkpoint of the world; prefetch off, so every step runs every filter,
   is drawn, serialised and sent to the browser), the browser's rendering included: the run
-  ends when the page shows the last step;
+  ends when the page shows the last step. Measured twice: first while the neural filters'
+  streams compile in the background (from their second step on), then once they are compiled
+  (the wait between the two is printed);
 * ``live, PF 100 000``: the same with the PF at 100 000 particles;
 * ``connected`` and ``tab built``, parts of ``first step``: seconds from ``page.goto`` to the
   page's websocket reaching the server (viser's client has loaded), and to the server having
@@ -39,6 +41,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from lab_client import wait_for  # noqa: E402
 
 from mepfrnn.lab.server import Lab, LabConfig  # noqa: E402
+from mepfrnn.models.fused import wait_for_warmups  # noqa: E402
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-sync"]
@@ -126,6 +129,11 @@ def main() -> None:
                 _shows_step(page, 1, tab.session.steps)
                 results["first_step_s"] = time.perf_counter() - start
                 names = [t.label for t in tab.session.tracks.values()]
+                # The neural filters' streams compile in the background from their second
+                # step on (mepfrnn.models.fused.stream_function): live once while they do,
+                # then in the steady state after it.
+                results["live_compiling_steps_per_s"] = _live(page, tab, args.steps)
+                results["stream_compile_wait_s"] = wait_for_warmups()
                 results["live_steps_per_s"] = _live(page, tab, args.steps)
                 with tab.session.lock:
                     tab.controls.slots["pf"].particles.value = 100_000
@@ -145,6 +153,11 @@ def main() -> None:
         f"connected after {results['connected_s']:.2f} s, tab built after "
         f"{results['tab_built_s']:.2f} s; an empty viser page shows its "
         f"text after {results['empty_viser_page_s']:.2f} s)"
+    )
+    print(
+        f"live {results['live_compiling_steps_per_s']:.1f} steps/s while the neural streams "
+        f"compile in the background (done {results['stream_compile_wait_s']:.1f} s after "
+        "that run; MEPFRNN_COMPILE=0: no compile, eager throughout)"
     )
     print(f"live {results['live_steps_per_s']:.1f} steps/s (target >= 30)")
     print(f"live, PF 100 000: {results['live_pf100k_steps_per_s']:.1f} steps/s (target >= 10)")

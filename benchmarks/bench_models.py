@@ -5,9 +5,11 @@ step in float32, ``fused-bf16``: the compiled step with bfloat16 matmuls): secon
 step (forward + backward + gradient clipping + RMSProp) on a batch of 150 x 100-step
 trajectories, inference milliseconds per step (eval mode, no gradients) through ``forward`` at
 batch 1 and batch 150, and the streaming ``step`` the lab uses at batch 1, plus the compile
-(warm-up) time of the first training call. The implementations are timed round-robin in one
-run and each figure is the best of ``--repeats`` (the machine is shared: the best run is the
-least disturbed one), so the ratios compare like with like. HeavyGRU runs on torch's fused GRU
+(warm-up) time of the first training call and the seconds waited for the stream's background
+compile (the fused stream runs eagerly until it is done; the timed streams are compiled).
+The implementations are timed round-robin in one run and each figure is the best of
+``--repeats`` (the machine is shared: the best run is the least disturbed one), so the ratios
+compare like with like. HeavyGRU runs on torch's fused GRU
 kernel and EnsembleGRU on batched matmuls: they have one implementation.
 
     .venv/bin/python benchmarks/bench_models.py                       # all models, labyrinth
@@ -26,6 +28,7 @@ from mepfrnn.devices import machine_name
 from mepfrnn.metrics import LOSSES
 from mepfrnn.models import MODEL_CLASSES, NeuralModel, build_model
 from mepfrnn.models.base import bfloat16_pays
+from mepfrnn.models.fused import wait_for_warmups
 from mepfrnn.models.particle import ParticleGRU
 from mepfrnn.simulate import Trajectories, simulate
 from mepfrnn.ssm import SimConfig
@@ -110,7 +113,8 @@ def main() -> None:
         print("fused-bf16 skipped: this CPU emulates bfloat16 matmuls (no AMX, no AVX-512 BF16)")
     print(
         f"{'model':<12} {'impl':<11} {'params':>9} {'compile s':>9} {'train s/step':>12} "
-        f"{'ms/step b1':>10} {'ms/step b' + str(args.batch):>12} {'stream b1':>9}"
+        f"{'ms/step b1':>10} {'ms/step b' + str(args.batch):>12} {'stream b1':>9} "
+        f"{'stream compile s':>16}"
     )
     for kind in args.models:
         base = build_model(kind, world, sim)
@@ -118,6 +122,7 @@ def main() -> None:
         impls = implementations if isinstance(base, ParticleGRU) else {"plain": (False, "float32")}
         models: dict[str, NeuralModel] = {}
         compile_seconds: dict[str, float] = {}
+        stream_compile: dict[str, float] = {}
         for name, (fused, precision) in impls.items():
             model = build_model(kind, world, sim)
             model.load_state_dict(base.state_dict())
@@ -128,7 +133,8 @@ def main() -> None:
             compile_seconds[name] = max(0.0, first - steady)
             for run in (inference(model, data, 1), inference(model, data, args.batch)):
                 run()  # compile the eval graphs outside the timed runs
-            streaming(model, data)()
+            streaming(model, data)()  # starts the stream's background compile (fused)
+            stream_compile[name] = wait_for_warmups()
         figures: dict[str, list[list[float]]] = {name: [[], [], [], []] for name in models}
         for _ in range(args.repeats):
             for name, model in models.items():  # round-robin: every implementation per round
@@ -146,7 +152,8 @@ def main() -> None:
             print(
                 f"{kind:<12} {name:<11} {params:>9} {compile_seconds[name]:>9.1f} "
                 f"{min(train):>12.3f} {min(single) * per_step:>10.3f} "
-                f"{min(full) * per_step:>12.3f} {min(stream) * per_step:>9.3f}",
+                f"{min(full) * per_step:>12.3f} {min(stream) * per_step:>9.3f} "
+                f"{stream_compile[name]:>16.1f}",
                 flush=True,
             )
 

@@ -33,6 +33,7 @@ from mepfrnn.errors import MepfrnnError
 from mepfrnn.filters import Filter
 from mepfrnn.filters.resampling import effective_sample_size
 from mepfrnn.metrics import fse, mse_c
+from mepfrnn.models.fused import wait_for_warmups
 from mepfrnn.simulate import Trajectories
 from mepfrnn.specs import build_filter
 from mepfrnn.ssm import SimConfig
@@ -157,7 +158,8 @@ def time_per_step(
     seed: int = 0,
 ) -> float:
     """Milliseconds per step filtering one trajectory at a time, streaming, averaged over the
-    steps of ``num_trajectories`` trajectories after an untimed warm-up trajectory."""
+    steps of ``num_trajectories`` trajectories after an untimed warm-up trajectory (and the
+    background compile it starts: the figure is the steady state a lab user sees)."""
     if num_trajectories <= 0:
         raise MepfrnnError(f"timing needs at least one trajectory, got {num_trajectories}")
     count = min(num_trajectories, len(trajectories))
@@ -173,6 +175,7 @@ def time_per_step(
             filt.estimate()
 
     one(count if len(trajectories) > count else 0)  # warm-up: caches, workspaces, allocator
+    wait_for_warmups()  # the neural filters' compiled stream, which compiles in the background
     _synchronize(device)
     start = time.perf_counter()
     for index in range(count):

@@ -4,6 +4,7 @@ keys -> the same forward, gradients, BatchNorm statistics, eval-mode folding and
 from __future__ import annotations
 
 import copy
+from concurrent.futures import Future
 
 import pytest
 import torch
@@ -106,6 +107,48 @@ def test_eval_mode_and_streaming_match_the_plain_cell(kind: str, world: World) -
             streams.append((state.hidden, out.estimate, out.weights))
     for a, b in zip(*streams, strict=True):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
+def test_the_small_batch_stream_compiles_in_the_background_then_takes_over(
+    monkeypatch: pytest.MonkeyPatch, world: World
+) -> None:
+    """The lab's one-trajectory stream: the first steps run eagerly (no compile pause), from the
+    second step on one background thread compiles the whole step, and once it is done the
+    compiled graph serves every step without compiling again in the caller's thread; the stream
+    agrees with the plain cell throughout, and the warm-up leaves the model's generator alone."""
+    from torch._dynamo.utils import counters
+
+    monkeypatch.setattr(fused, "EAGER_BATCH", 8)
+    model, plain = pair("mepfrnn", world)
+    data = simulate(world, 1, SIM, seed=4)
+    estimates = []
+    with torch.no_grad():
+        for m in (model, plain):
+            seeded(m, 13).eval()
+            state = m.initial_state(1)
+            outs = []
+            for t in range(SIM.steps):
+                state, out = m.step(state, data.motions[:, t], data.measurements[:, t])
+                if m is model and t == 0:  # the first step: eager, nothing compiling yet
+                    assert list(fused._WARMUPS[model].values()) == [1]
+                if m is model and t == 1:  # queued; the step returned while it compiles
+                    (future,) = fused._WARMUPS[model].values()
+                    assert isinstance(future, Future) and not future.done()
+                    generator = m.generator.get_state()
+                    fused.wait_for_warmups(timeout=600)
+                    assert future.done()
+                    assert torch.equal(m.generator.get_state(), generator)
+                    graphs = counters["stats"]["unique_graphs"]
+                outs.append(out.estimate)
+            estimates.append(torch.stack(outs))
+    assert counters["stats"]["unique_graphs"] == graphs  # steps 2-5: compiled, no new graph
+    assert len(fused._WARMUPS[model]) == 1 and future.result() > 0
+    args = (state.hidden, state.log_weights, None, data.motions[:, 0], data.measurements[:, 0])
+    with torch.no_grad():  # the same shapes and modes: the compiled step is the one served
+        assert fused.stream_function(model, (*args, torch.zeros(3, dtype=torch.int32))) is (
+            fused.compiled("stream_step")
+        )
+    torch.testing.assert_close(estimates[0], estimates[1], atol=1e-5, rtol=1e-4)
 
 
 def test_resampling_picks_the_same_ancestors_as_searchsorted() -> None:

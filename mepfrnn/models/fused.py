@@ -5,8 +5,10 @@ Why a free function: compiling a bound method guards on the module instance, so 
 (each lab tab, each evaluated checkpoint) would compile again and soon hit dynamo's recompile
 limit. Here the graph depends only on tensor shapes and dtypes and on three static choices (the
 weight-increment form, training or eval BatchNorm, whether the head runs), so one compiled
-artefact serves every instance; inductor's on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default
-under the system temp folder) makes later processes skip most of the compile.
+artefact serves every instance (the streaming step takes the model as an argument, whose
+parameters dynamo lifts into graph inputs: the same holds per configuration and world);
+inductor's on-disk cache (``TORCHINDUCTOR_CACHE_DIR``, default under the system temp folder)
+makes later processes skip most of the compile.
 
 Randomness is counter-based: each step gets three random 31-bit keys from the model's
 generator, and every noise value is a hash of (key, element index) (:func:`counter_uniform`,
@@ -23,12 +25,19 @@ from __future__ import annotations
 
 import math
 import os
+import queue
+import threading
+import time
 import warnings
+import weakref
 from collections.abc import Callable
-from typing import Literal, NamedTuple
+from concurrent.futures import Future
+from concurrent.futures import wait as futures_wait
+from typing import Any, Literal, NamedTuple, Protocol
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from mepfrnn.geometry import nearest_beacons
 from mepfrnn.models.base import SMALL_BATCH
@@ -182,13 +191,39 @@ def step_outputs(
     return particles, normalised, weights, pose_mean(particles, weights)
 
 
+class StreamModel(Protocol):
+    """What :func:`stream_step` needs of a particle model (``ParticleGRU``)."""
+
+    head: Any  # PoseHead: its width and height decode the raw outputs
+
+    def stream_args(
+        self,
+        hidden: torch.Tensor,
+        log_weights: torch.Tensor,
+        context: Any,
+        motion: torch.Tensor,
+        measurement: torch.Tensor,
+        keys: torch.Tensor,
+    ) -> tuple[Any, ...]: ...
+
+
 def stream_step(
-    *args: object, width: float, height: float
+    model: StreamModel,
+    hidden: torch.Tensor,
+    log_weights: torch.Tensor,
+    context: Any,
+    motion: torch.Tensor,
+    measurement: torch.Tensor,
+    keys: torch.Tensor,
 ) -> tuple[CellOut, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]:
-    """:func:`cell_step` and :func:`step_outputs` as one graph: the lab's one-step-at-a-time
-    path pays the compiled call's fixed overhead (guards, wrapper) once per step, not twice."""
-    out = cell_step(*args)  # type: ignore[arg-type]
-    return out, step_outputs(out.raw, out.log_weights, width, height)
+    """One whole streaming step as one graph: the inputs' preparation (normalisation, the
+    embeddings, the input columns of the two Linears), :func:`cell_step` and
+    :func:`step_outputs`. The lab steps one trajectory at a time, where each eager torch op
+    costs microseconds of dispatch and the step is about 190 of them; compiled, the step pays
+    one call's fixed overhead. The model is an argument (its parameters become graph inputs),
+    so instances of one configuration on one world share the compiled graph."""
+    out = cell_step(*model.stream_args(hidden, log_weights, context, motion, measurement, keys))
+    return out, step_outputs(out.raw, out.log_weights, model.head.width, model.head.height)
 
 
 def compile_enabled() -> bool:
@@ -211,7 +246,11 @@ def compiled(name: str) -> Callable:
         # do precisions and modes: room for all of them before dynamo gives up on a frame.
         torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 64)
         function = {"cell_step": cell_step, "stream_step": stream_step}[name]
-        fast = torch.compile(function, dynamic=False)
+        # The stream's graph is small and called once per step: a C++ wrapper around its
+        # kernels halves the fixed cost of a call (Python's wrapper allocates and checks every
+        # buffer). Training's graph keeps the Python wrapper, which autograd runs through.
+        options = {"cpp_wrapper": True} if name == "stream_step" else None
+        fast = torch.compile(function, dynamic=False, options=options)
 
         def call(*args: object, **kwargs: object) -> object:
             if _BROKEN:
@@ -230,10 +269,11 @@ def compiled(name: str) -> Callable:
     return _COMPILED[name]
 
 
-# Up to this many trajectories the fused code runs uncompiled: at batch 1 a compiled call's
-# fixed cost (guards, wrapper: about 0.2 ms) eats most of what fusion saves, while the first
-# call of each new graph compiles for 10-20 s, a pause the lab's one-trajectory stream would
-# show its user once per model kind. From about this size up compiling pays.
+# Up to this many trajectories ``forward`` runs the fused cell uncompiled: at batch 1 a compiled
+# call's fixed cost (guards, wrapper: about 0.1-0.2 ms per step) eats most of what fusion saves
+# there, while the first call of each new graph compiles for 10-20 s. The streaming step, whose
+# one graph holds the whole step, compiles such batches in the background instead
+# (:func:`stream_function`). From about this size up compiling at the first call pays.
 EAGER_BATCH = SMALL_BATCH
 
 
@@ -246,6 +286,90 @@ def cell_function(batch: int) -> Callable[..., CellOut]:
     return compiled("cell_step") if use_compiled(batch) else cell_step
 
 
-def stream_function(batch: int) -> Callable:
-    """The fused step and its outputs for the streaming call (compiled unless small)."""
-    return compiled("stream_step") if use_compiled(batch) else stream_step
+def stream_function(model: nn.Module, args: tuple[Any, ...]) -> Callable:
+    """:func:`stream_step`, compiled or not, for ``args`` (its arguments after ``model``).
+
+    Batches above ``EAGER_BATCH`` compile at the first call, like :func:`cell_function`. Small
+    ones (the lab's single trajectory) would pause the caller for the compile (10-20 s cold,
+    about 2 s from inductor's disk cache), so they run eagerly while a background thread
+    compiles the graph for this model and these shapes (:func:`warm_up`); once that is done the
+    compiled step takes over. The two agree to float tolerance, not bit for bit, so a seeded
+    run that crosses the switch differs from one that does not in the last digits."""
+    if not compile_enabled():
+        return stream_step
+    batch = args[0].shape[0]
+    if batch > EAGER_BATCH:
+        return compiled("stream_step")
+    if not WARM_SMALL_BATCHES:
+        return stream_step
+    return compiled("stream_step") if warm_up(model, args) else stream_step
+
+
+#: Compile small-batch streams in the background (see :func:`stream_function`).
+WARM_SMALL_BATCHES = True
+#: Queue the compile at a model's second small-batch step: the lab draws a new tab's first step
+#: before its page shows, and a compile beside it would slow that down.
+WARM_AFTER_STEPS = 2
+#: Per model and shapes: the steps streamed so far, then the compile's future.
+_WARMUPS: weakref.WeakKeyDictionary[nn.Module, dict[tuple, int | Future]] = (
+    weakref.WeakKeyDictionary()
+)
+_WARMUP_LOCK = threading.Lock()
+_QUEUE: queue.SimpleQueue[tuple[Future, nn.Module, tuple[Any, ...], bool]] = queue.SimpleQueue()
+_WORKER: list[threading.Thread] = []
+
+
+def warm_up(model: nn.Module, args: tuple[Any, ...]) -> bool:
+    """Whether the compiled stream is ready for ``model`` and the shapes of ``args``; if it is
+    not and nobody asked yet (from the ``WARM_AFTER_STEPS``-th step on), queue its compile for
+    the one background thread (one graph at a time, so compiling takes at most one core), which
+    calls it on copies of ``args`` with zero noise keys: the model's generator and state are
+    left alone."""
+    key = (
+        tuple(tuple(a.shape) if isinstance(a, torch.Tensor) else None for a in args),
+        model.training,
+        torch.is_grad_enabled(),
+    )
+    with _WARMUP_LOCK:
+        futures = _WARMUPS.setdefault(model, {})
+        future = futures.get(key)
+        if not isinstance(future, Future):
+            steps = (future or 0) + 1
+            if steps < WARM_AFTER_STEPS:
+                futures[key] = steps
+                return False
+            if not _WORKER:  # a daemon: a compile in progress never holds up the exit
+                _WORKER.append(threading.Thread(target=_compile_queued, daemon=True))
+                _WORKER[0].start()
+            copies = tuple(a.clone() if isinstance(a, torch.Tensor) else a for a in args)
+            futures[key] = Future()
+            _QUEUE.put((futures[key], model, (*copies[:-1], torch.zeros_like(args[-1])), key[2]))
+            return False
+    return future.done() and future.exception() is None
+
+
+def _compile_queued() -> None:
+    """The background thread: compile (or load from inductor's disk cache) each queued stream
+    graph by calling it once; its future gets the seconds taken."""
+    while True:
+        future, model, args, grad = _QUEUE.get()
+        start = time.perf_counter()
+        try:
+            with torch.set_grad_enabled(grad):  # grad mode is per thread: the caller's here too
+                compiled("stream_step")(model, *args)
+        except Exception as error:  # the eager step goes on; say why once per graph
+            reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+            warnings.warn(f"compiling the stream failed ({reason}); it runs eagerly", stacklevel=1)
+            future.set_exception(error)
+        else:
+            future.set_result(time.perf_counter() - start)
+
+
+def wait_for_warmups(timeout: float | None = None) -> float:
+    """Block until every background compile asked for so far is done (benchmarks and tests
+    time the compiled stream, not the eager one it starts as); the seconds waited."""
+    start = time.perf_counter()
+    with _WARMUP_LOCK:
+        pending = [f for fs in _WARMUPS.values() for f in fs.values() if isinstance(f, Future)]
+    futures_wait(pending, timeout)
+    return time.perf_counter() - start

@@ -295,21 +295,36 @@ class ParticleGRU(NeuralModel):
                 bn.running_var.copy_(out.running_var)
                 bn.num_batches_tracked.add_(1)
 
+    def stream_args(
+        self,
+        hidden: torch.Tensor,
+        log_weights: torch.Tensor,
+        context: Any,
+        motion: torch.Tensor,
+        measurement: torch.Tensor,
+        keys: torch.Tensor,
+    ) -> tuple[object, ...]:
+        """:func:`cell_step`'s arguments for one streaming step (inside the compiled stream)."""
+        with self.precision_context(hidden.shape[0]):
+            inputs = self.prepare(motion[:, None], measurement[:, None], context)
+            state = ParticleState(hidden, log_weights, context)
+            return self._fused_args(state, inputs, 0, self._cell_params(), keys)
+
     def step(
         self, state: ParticleState, motion: torch.Tensor, measurement: torch.Tensor
     ) -> tuple[ParticleState, StepOutput]:
-        inputs = self.prepare(motion[:, None], measurement[:, None], state.context)
         keys = self._noise_keys(1)[0]
         if self.fused:
-            with self.precision_context(state.hidden.shape[0]):
-                args = self._fused_args(state, inputs, 0, self._cell_params(), keys)
-                out, outputs = stream_function(state.hidden.shape[0])(
-                    *args, width=self.head.width, height=self.head.height
-                )
+            # contiguous: the compiled stream is specialised on strides, and the lab passes
+            # slices of whole trajectories
+            args = (state.hidden, state.log_weights, state.context)
+            args += (motion.contiguous(), measurement.contiguous(), keys)
+            out, outputs = stream_function(self, args)(self, *args)
             self._keep_running_stats(out)
             particles, log_weights, weights, estimate = outputs
             hidden = out.hidden
         else:
+            inputs = self.prepare(motion[:, None], measurement[:, None], state.context)
             hidden, log_weights = self._advance_plain(
                 state, inputs, 0, self._hidden_weights(), keys
             )
