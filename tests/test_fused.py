@@ -4,7 +4,11 @@ keys -> the same forward, gradients, BatchNorm statistics, eval-mode folding and
 from __future__ import annotations
 
 import copy
+import os
+import subprocess
+import sys
 from concurrent.futures import Future
+from pathlib import Path
 
 import pytest
 import torch
@@ -149,6 +153,37 @@ def test_the_small_batch_stream_compiles_in_the_background_then_takes_over(
             fused.compiled("stream_step")
         )
     torch.testing.assert_close(estimates[0], estimates[1], atol=1e-5, rtol=1e-4)
+
+
+EXIT_WHILE_COMPILING = """
+import torch
+from mepfrnn.models import build_model, fused
+from mepfrnn.world import get_world
+model = build_model("mepfrnn", get_world("world10")).eval()
+state = model.initial_state(1)
+with torch.no_grad():
+    for _ in range(3):
+        state, _ = model.step(state, torch.randn(1, 3), torch.rand(1, 5))
+assert fused.compiling()
+print("exiting")
+"""
+
+
+def test_an_exit_during_the_background_compile_is_clean(tmp_path: Path) -> None:
+    """A process that ends while its stream compiles (the lab stopped in its first minute)
+    waits for that compile and exits 0: no abort from a thread killed inside the compiler, no
+    warning about a compile cut short. A fresh inductor cache makes sure it is compiling."""
+    env = {**os.environ, "MEPFRNN_COMPILE": "1", "TORCHINDUCTOR_CACHE_DIR": str(tmp_path)}
+    result = subprocess.run(
+        [sys.executable, "-c", EXIT_WHILE_COMPILING],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "exiting"
+    assert "terminate" not in result.stderr and "failed" not in result.stderr, result.stderr
 
 
 def test_resampling_picks_the_same_ancestors_as_searchsorted() -> None:

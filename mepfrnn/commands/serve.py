@@ -89,6 +89,7 @@ def serve(args: argparse.Namespace) -> int:
 
     from mepfrnn.lab.server import Lab, LabConfig  # pulls in viser: import only when serving
     from mepfrnn.memory import limit_malloc_arenas
+    from mepfrnn.models.fused import compiling
 
     torch.set_num_threads(1)
     limit_malloc_arenas()  # a long-lived server: closed tabs' memory must come back
@@ -136,5 +137,11 @@ def serve(args: argparse.Namespace) -> int:
         if running:
             print(f"stopping {running} training job(s)...", file=sys.stderr, flush=True)
         lab.stop()
+    if compiling():  # the process exits once the compile in progress is done
+        print(
+            "waiting for the neural filters' background compile to finish...",
+            file=sys.stderr,
+            flush=True,
+        )
     print("mePFRNN lab stopped", flush=True)
     return 0

@@ -23,15 +23,15 @@ oracle uses ``torch.searchsorted`` for the same draw.
 
 from __future__ import annotations
 
+import concurrent.futures.thread
 import math
 import os
-import queue
 import threading
 import time
 import warnings
 import weakref
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import wait as futures_wait
 from typing import Any, Literal, NamedTuple, Protocol
 
@@ -315,8 +315,11 @@ _WARMUPS: weakref.WeakKeyDictionary[nn.Module, dict[tuple, int | Future]] = (
     weakref.WeakKeyDictionary()
 )
 _WARMUP_LOCK = threading.Lock()
-_QUEUE: queue.SimpleQueue[tuple[Future, nn.Module, tuple[Any, ...], bool]] = queue.SimpleQueue()
-_WORKER: list[threading.Thread] = []
+#: One worker thread. Not a daemon: the interpreter would kill a daemon inside the compiler's
+#: C++ code at exit, which aborts the process ("terminate called without an active
+#: exception"); an executor's worker finishes the compile in progress at exit and drops the
+#: queued ones.
+_WORKER: list[ThreadPoolExecutor] = []
 
 
 def warm_up(model: nn.Module, args: tuple[Any, ...]) -> bool:
@@ -338,31 +341,37 @@ def warm_up(model: nn.Module, args: tuple[Any, ...]) -> bool:
             if steps < WARM_AFTER_STEPS:
                 futures[key] = steps
                 return False
-            if not _WORKER:  # a daemon: a compile in progress never holds up the exit
-                _WORKER.append(threading.Thread(target=_compile_queued, daemon=True))
-                _WORKER[0].start()
+            if not _WORKER:
+                _WORKER.append(ThreadPoolExecutor(1, thread_name_prefix="mepfrnn-compile"))
             copies = tuple(a.clone() if isinstance(a, torch.Tensor) else a for a in args)
-            futures[key] = Future()
-            _QUEUE.put((futures[key], model, (*copies[:-1], torch.zeros_like(args[-1])), key[2]))
+            copies = (*copies[:-1], torch.zeros_like(args[-1]))
+            futures[key] = _WORKER[0].submit(_compile_stream, model, copies, key[2])
             return False
     return future.done() and future.exception() is None
 
 
-def _compile_queued() -> None:
-    """The background thread: compile (or load from inductor's disk cache) each queued stream
-    graph by calling it once; its future gets the seconds taken."""
-    while True:
-        future, model, args, grad = _QUEUE.get()
-        start = time.perf_counter()
-        try:
-            with torch.set_grad_enabled(grad):  # grad mode is per thread: the caller's here too
-                compiled("stream_step")(model, *args)
-        except Exception as error:  # the eager step goes on; say why once per graph
+def _compile_stream(model: nn.Module, args: tuple[Any, ...], grad: bool) -> float:
+    """On the worker: compile (or load from inductor's disk cache) the stream graph by calling
+    it once; the seconds taken."""
+    start = time.perf_counter()
+    try:
+        with torch.set_grad_enabled(grad):  # grad mode is per thread: the caller's here too
+            compiled("stream_step")(model, *args)
+    except Exception as error:  # the eager step goes on; say why once per graph
+        # Unless the interpreter's exit cut it short (concurrent.futures marks its start).
+        if not getattr(concurrent.futures.thread, "_shutdown", False):
             reason = str(error).splitlines()[0] if str(error) else type(error).__name__
             warnings.warn(f"compiling the stream failed ({reason}); it runs eagerly", stacklevel=1)
-            future.set_exception(error)
-        else:
-            future.set_result(time.perf_counter() - start)
+        raise
+    return time.perf_counter() - start
+
+
+def compiling() -> bool:
+    """Whether a background compile is running or queued (an exit now waits for the one that
+    runs)."""
+    with _WARMUP_LOCK:
+        futures = [f for fs in _WARMUPS.values() for f in fs.values() if isinstance(f, Future)]
+    return any(not f.done() for f in futures)
 
 
 def wait_for_warmups(timeout: float | None = None) -> float:
