@@ -290,23 +290,19 @@ def stream_function(model: nn.Module, args: tuple[Any, ...]) -> Callable:
     """:func:`stream_step`, compiled or not, for ``args`` (its arguments after ``model``).
 
     Batches above ``EAGER_BATCH`` compile at the first call, like :func:`cell_function`. Small
-    ones (the lab's single trajectory) would pause the caller for the compile (10-20 s cold,
-    about 2 s from inductor's disk cache), so they run eagerly while a background thread
+    ones (the lab's single trajectory) would pause the caller for the compile (10-30 s cold,
+    2-4 s from inductor's disk cache), so they run eagerly while a background thread
     compiles the graph for this model and these shapes (:func:`warm_up`); once that is done the
     compiled step takes over. The two agree to float tolerance, not bit for bit, so a seeded
     run that crosses the switch differs from one that does not in the last digits."""
     if not compile_enabled():
         return stream_step
     batch = args[0].shape[0]
-    if batch > EAGER_BATCH:
+    if batch > EAGER_BATCH or warm_up(model, args):
         return compiled("stream_step")
-    if not WARM_SMALL_BATCHES:
-        return stream_step
-    return compiled("stream_step") if warm_up(model, args) else stream_step
+    return stream_step
 
 
-#: Compile small-batch streams in the background (see :func:`stream_function`).
-WARM_SMALL_BATCHES = True
 #: Queue the compile at a model's second small-batch step: the lab draws a new tab's first step
 #: before its page shows, and a compile beside it would slow that down.
 WARM_AFTER_STEPS = 2
@@ -366,19 +362,21 @@ def _compile_stream(model: nn.Module, args: tuple[Any, ...], grad: bool) -> floa
     return time.perf_counter() - start
 
 
+def _compiles() -> list[Future]:
+    """Every background compile asked for so far, done or not."""
+    with _WARMUP_LOCK:
+        return [f for fs in _WARMUPS.values() for f in fs.values() if isinstance(f, Future)]
+
+
 def compiling() -> bool:
     """Whether a background compile is running or queued (an exit now waits for the one that
     runs)."""
-    with _WARMUP_LOCK:
-        futures = [f for fs in _WARMUPS.values() for f in fs.values() if isinstance(f, Future)]
-    return any(not f.done() for f in futures)
+    return any(not future.done() for future in _compiles())
 
 
 def wait_for_warmups(timeout: float | None = None) -> float:
     """Block until every background compile asked for so far is done (benchmarks and tests
     time the compiled stream, not the eager one it starts as); the seconds waited."""
     start = time.perf_counter()
-    with _WARMUP_LOCK:
-        pending = [f for fs in _WARMUPS.values() for f in fs.values() if isinstance(f, Future)]
-    futures_wait(pending, timeout)
+    futures_wait(_compiles(), timeout)
     return time.perf_counter() - start
