@@ -196,25 +196,13 @@ class StreamModel(Protocol):
 
     head: Any  # PoseHead: its width and height decode the raw outputs
 
-    def stream_args(
-        self,
-        hidden: torch.Tensor,
-        log_weights: torch.Tensor,
-        context: Any,
-        motion: torch.Tensor,
-        measurement: torch.Tensor,
-        keys: torch.Tensor,
-    ) -> tuple[Any, ...]: ...
+    def stream_args(self, *args: Any) -> tuple[Any, ...]:
+        """(hidden, log-weights, context, motion, measurement, keys) -> cell_step's arguments."""
+        ...
 
 
 def stream_step(
-    model: StreamModel,
-    hidden: torch.Tensor,
-    log_weights: torch.Tensor,
-    context: Any,
-    motion: torch.Tensor,
-    measurement: torch.Tensor,
-    keys: torch.Tensor,
+    model: StreamModel, *args: Any
 ) -> tuple[CellOut, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]:
     """One whole streaming step as one graph: the inputs' preparation (normalisation, the
     embeddings, the input columns of the two Linears), :func:`cell_step` and
@@ -222,7 +210,7 @@ def stream_step(
     costs microseconds of dispatch and the step is about 190 of them; compiled, the step pays
     one call's fixed overhead. The model is an argument (its parameters become graph inputs),
     so instances of one configuration on one world share the compiled graph."""
-    out = cell_step(*model.stream_args(hidden, log_weights, context, motion, measurement, keys))
+    out = cell_step(*model.stream_args(*args))
     return out, step_outputs(out.raw, out.log_weights, model.head.width, model.head.height)
 
 
