@@ -14,6 +14,9 @@ Three figures, each printed on its own line:
   streams compile in the background (from their second step on), then once they are compiled
   (the wait between the two is printed);
 * ``live, PF 100 000``: the same with the PF at 100 000 particles;
+* ``first step, warm browser``: the same for a second page load in the same browser (its HTTP,
+  code and GPU shader caches warm, as for a lecturer who opened the lab before), measured
+  after the live runs;
 * ``connected`` and ``tab built``, parts of ``first step``: seconds from ``page.goto`` to the
   page's websocket reaching the server (viser's client has loaded), and to the server having
   built the tab (GUI, filters, the first step drawn and sent, the extension panels);
@@ -139,6 +142,12 @@ def main() -> None:
                     tab.controls.slots["pf"].particles.value = 100_000
                 results["live_pf100k_steps_per_s"] = _live(page, tab, args.steps)
                 page.close()
+                page = context.new_page()
+                start = time.perf_counter()
+                page.goto(f"http://127.0.0.1:{lab.port}/", timeout=120_000)
+                _shows_step(page, 1, tab.session.steps)
+                results["first_step_warm_s"] = time.perf_counter() - start
+                page.close()
                 results["empty_viser_page_s"] = _empty_page(context)
                 context.close()
         finally:
@@ -154,6 +163,8 @@ def main() -> None:
         f"{results['tab_built_s']:.2f} s; an empty viser page shows its "
         f"text after {results['empty_viser_page_s']:.2f} s)"
     )
+    warm = results["first_step_warm_s"]
+    print(f"first step {warm:.2f} s after a second page load (warm browser)")
     print(
         f"live {results['live_compiling_steps_per_s']:.1f} steps/s while the neural streams "
         f"compile in the background (done {results['stream_compile_wait_s']:.1f} s after "
