@@ -28,13 +28,18 @@ Precision = Literal["float32", "bfloat16"]
 SMALL_BATCH = 8  # up to this many trajectories: no autocast and no compiled step
 
 
-@functools.cache
+@torch.compiler.assume_constant_result  # compiled code takes it as a constant
 def bfloat16_pays(device_type: str) -> bool:
     """Whether bfloat16 matmuls are native on ``device_type``: a GPU, or a CPU with AMX or
     AVX-512 BF16. Elsewhere oneDNN emulates them: on a 2-core AVX2 AMD EPYC, a (4500 x 64) @
     (64 x 128) product ran at 1.6 GFLOP/s in bfloat16 against 41 in float32 (one thread), and a
     mePFRNN training step took 18.8 s instead of 2.8 (``benchmarks/bench_models.py``). There a
     model or recipe asking for bfloat16 runs float32 matmuls, which are more precise."""
+    return _bfloat16_native(device_type)
+
+
+@functools.cache  # not called by compiled code directly: dynamo warns on traced caches
+def _bfloat16_native(device_type: str) -> bool:
     if device_type != "cpu":
         return True
     return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
