@@ -191,7 +191,9 @@ class CheckpointSummary(BaseModel):
     )
     threads: int | None = Field(None, description="torch threads it trained on (None: default)")
     recipe: str | None = Field(
-        None, description="fast, paper or custom (mepfrnn.train.recipe_of); None: older files"
+        None,
+        description="fast, fast with another lr, paper or custom (mepfrnn.train.recipe_of); "
+        "None: older files",
     )
     machines: list[str] = Field(
         default_factory=list,

@@ -143,7 +143,8 @@ FAST_RECIPE: dict[str, Any] = {
 def recipe_of(train_config: dict[str, Any]) -> str:
     """Which recipe a run's saved TrainConfig used: ``fast`` (every setting of
     :data:`FAST_RECIPE` but the precision, which falls back to float32 where bfloat16 does not
-    pay), ``paper`` (those settings at TrainConfig's defaults, the paper's), else ``custom``."""
+    pay), ``fast, lr X`` (the same at another peak learning rate), ``paper`` (those settings at
+    TrainConfig's defaults, the paper's), else ``custom``."""
 
     def uses(settings: dict[str, Any]) -> bool:
         defaults = {key: TrainConfig.model_fields[key].default for key in settings}
@@ -155,6 +156,8 @@ def recipe_of(train_config: dict[str, Any]) -> str:
 
     if uses(FAST_RECIPE):
         return "fast"
+    if uses({key: value for key, value in FAST_RECIPE.items() if key != "lr"}):
+        return f"fast, lr {train_config.get('lr', TrainConfig.model_fields['lr'].default):g}"
     if uses({key: TrainConfig.model_fields[key].default for key in FAST_RECIPE}):
         return "paper"
     return "custom"

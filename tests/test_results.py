@@ -302,5 +302,6 @@ def test_a_checkpoint_says_which_recipe_it_was_trained_with() -> None:
     fast = {**paper, **FAST_RECIPE}
     assert recipe_of(fast) == "fast"
     assert recipe_of({**fast, "precision": "float32"}) == "fast"  # where bfloat16 does not pay
-    assert recipe_of({**fast, "lr": 1e-3}) == "custom"
+    assert recipe_of({**fast, "lr": 1e-3}) == "fast, lr 0.001"  # a model's own peak rate
+    assert recipe_of({**fast, "optimizer": "rmsprop"}) == "custom"
     assert recipe_of({**paper, "warmup_steps": 5}) == "custom"
