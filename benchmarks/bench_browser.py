@@ -1,7 +1,7 @@
 """Speed of the lab in a real browser: headless Chromium (Debian's, software WebGL) driven by
 Playwright, connected to an in-process lab server (issue 12).
 
-Three figures, each printed on its own line:
+The figures, each printed on its own line:
 
 * ``first step``: seconds from ``page.goto`` to the page showing "step 1 / T" (the server
   has built the tab, drawn the first step and the browser has rendered the numbers); the page
