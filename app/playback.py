@@ -69,9 +69,9 @@ class Player:
     def _set_playing(self, playing: bool) -> None:
         if playing == self.playing:
             return
+        self.on_state(playing)  # first, so whoever sees the new state sees the GUI say so
         self.playing = playing
         self._wake.set()
-        self.on_state(playing)
 
     def _run(self) -> None:
         next_tick = time.perf_counter()
