@@ -262,6 +262,11 @@ class ResultsConfig(BaseModel):
     models: tuple[str, ...] = TABLE1_MODELS
     classical: tuple[str, ...] = TABLE1_CLASSICAL
     sweep: tuple[str, ...] = TABLE2_SPECS
+    only: tuple[str, ...] = Field(
+        (),
+        description="re-evaluate only these (neural kinds, pf/mkf, or specs such as pf:200) "
+        "and keep every other row from the world's saved results; empty: evaluate everything",
+    )
 
 
 def shipped_checkpoint(root: Path, world: World, kind: str) -> Path | None:
@@ -311,13 +316,88 @@ def _load_average() -> float | None:
         return None
 
 
+def _selects(only: Sequence[str], kind: str, spec: str) -> bool:
+    """Whether a row of ``kind`` built from ``spec`` is one ``only`` names (all rows if empty)."""
+    return not only or kind in only or spec in only
+
+
+def check_only(config: ResultsConfig) -> None:
+    """``config.only`` names nothing but the configured kinds and specs (a typo would
+    otherwise keep every row and evaluate nothing)."""
+    known = set(config.models) | set(config.classical) | set(config.sweep)
+    known |= {spec.split(":")[0] for spec in (*config.classical, *config.sweep)}
+    unknown = [name for name in config.only if name not in known]
+    if unknown:
+        raise MepfrnnError(
+            f"--only {', '.join(unknown)}: not a filter of the tables; "
+            f"choose from {', '.join(sorted(known))}"
+        )
+
+
+def _check_comparable(previous: WorldResults, world: World, config: ResultsConfig) -> None:
+    """``previous`` was evaluated on the test split and settings a new run would use, so its
+    rows can stand beside new ones."""
+    wanted = {
+        "world fingerprint": (previous.fingerprint, world.fingerprint()),
+        "test trajectories": (previous.test_size, config.test_size),
+        "Table 2 trajectories": (
+            previous.sweep_test_size,
+            min(config.sweep_test_size, config.test_size),
+        ),
+        "seed": (previous.seed, config.seed),
+        "timed trajectories": (previous.timing_trajectories, config.timing_trajectories),
+        "torch threads": (previous.threads, torch.get_num_threads()),
+        "device": (previous.device, config.device),
+    }
+    for what, (saved, now) in wanted.items():
+        if saved != now:
+            raise MepfrnnError(
+                f"{world.name}: the saved results have {what} {saved}, this run {now}: "
+                "evaluate the whole world (leave out --only)"
+            )
+
+
+def _kept(previous: WorldResults, rows: str, spec: str, world: str) -> FilterEvaluation:
+    """The saved row of ``spec`` in ``previous``'s ``rows`` (table1, table2, table2_reference)."""
+    for evaluation in getattr(previous, rows):
+        if evaluation.row.spec == spec:
+            return evaluation
+    raise MepfrnnError(
+        f"{world}: the saved results have no {rows} row for {spec}: evaluate it too (--only)"
+    )
+
+
+def _same_checkpoint(previous: WorldResults, summary: CheckpointSummary) -> None:
+    """A kept neural row was evaluated on the checkpoint that is on disk now."""
+    for saved in previous.checkpoints:
+        if saved.path == summary.path:
+            if (saved.created, saved.best_epoch, saved.val_mse_c) == (
+                summary.created,
+                summary.best_epoch,
+                summary.val_mse_c,
+            ):
+                return
+            break
+    raise MepfrnnError(
+        f"{summary.path} is not the checkpoint the saved results evaluated: "
+        f"re-evaluate it too (--only {summary.kind})"
+    )
+
+
 def evaluate_world(
-    world: World, config: ResultsConfig | None = None, log: Log | None = None
+    world: World,
+    config: ResultsConfig | None = None,
+    log: Log | None = None,
+    previous: WorldResults | None = None,
 ) -> WorldResults:
     """Table 1, Table 2 and the checkpoint summaries of ``world`` (see the module docstring).
 
     Every filter is built before anything runs, so a broken checkpoint fails at once (a
     one-line :class:`MepfrnnError`); a missing one is listed in ``missing`` and left out.
+    With ``config.only``, only the rows it names are evaluated and every other row is taken
+    from ``previous`` (the world's saved results), which must have used the same test split
+    and settings, and, for a kept neural row, the checkpoint on disk now; a note says which
+    rows are new. Retraining one model then costs its own rows, not Table 2's 10 000 particles.
     """
     config = config or ResultsConfig()
     say = log or (lambda _: None)
@@ -325,8 +405,19 @@ def evaluate_world(
     load_before = _load_average()
     sim = SimConfig()
     notes: list[str] = []
+    only = config.only
+    if only:
+        check_only(config)
+        if previous is None:
+            raise MepfrnnError(
+                f"{world.name}: --only keeps the other rows of the saved results, and there "
+                "are none: evaluate the whole world first (leave out --only)"
+            )
+        _check_comparable(previous, world, config)
+        notes = list(previous.notes)
 
     neural: list[tuple[str, Filter]] = []
+    order: list[tuple[str, str]] = []  # (spec, kind) of every neural row, in model order
     summaries: list[CheckpointSummary] = []
     missing: list[str] = []
     for kind in config.models:
@@ -338,13 +429,27 @@ def evaluate_world(
         manifest = read_manifest(path)
         if manifest.kind != kind:
             raise MepfrnnError(f"checkpoint {path} holds a '{manifest.kind}' model, not '{kind}'")
+        summary = summarize_checkpoint(path)
+        summaries.append(summary)
+        order.append((str(path), kind))
+        if not _selects(only, kind, str(path)):
+            assert previous is not None
+            _same_checkpoint(previous, summary)
+            continue
         filt = build_filter(str(path), world, sim, config.device)
         if filt.sim != sim:
             notes.append(f"{path} was trained with another SimConfig than the test split's")
         neural.append((str(path), filt))
-        summaries.append(summarize_checkpoint(path))
-    classical = [(spec, build_filter(spec, world, sim, config.device)) for spec in config.classical]
-    sweep = [(spec, build_filter(spec, world, sim, config.device)) for spec in config.sweep]
+    classical = [
+        (spec, build_filter(spec, world, sim, config.device))
+        for spec in config.classical
+        if _selects(only, spec.split(":")[0], spec)
+    ]
+    sweep = [
+        (spec, build_filter(spec, world, sim, config.device))
+        for spec in config.sweep
+        if _selects(only, spec.split(":")[0], spec)
+    ]
 
     trajectories = load_or_simulate(world, "test", config.test_size, sim, config.data_dir)
     sweep_size = min(config.sweep_test_size, len(trajectories))
@@ -372,13 +477,36 @@ def evaluate_world(
         return evaluation
 
     timing = config.timing_trajectories
-    table1 = [run(s, f, trajectories, timing, "Table 1", sweep_size) for s, f in neural + classical]
-    table2 = [run(s, f, subset, timing, "Table 2") for s, f in sweep]
-    reference = [
-        run(s, f, subset, 0, "Table 2 reference")
-        for s, f in (neural if sweep else [])
+    fresh1 = {
+        s: run(s, f, trajectories, timing, "Table 1", sweep_size) for s, f in neural + classical
+    }
+    fresh2 = {s: run(s, f, subset, timing, "Table 2") for s, f in sweep}
+    fresh_reference = {
+        s: run(s, f, subset, 0, "Table 2 reference")
+        for s, f in (neural if config.sweep else [])
         if f.kind in MEPFRNN_KINDS
-    ]
+    }
+    order1 = [spec for spec, _ in order] + list(config.classical)
+    reference_specs = [spec for spec, kind in order if kind in MEPFRNN_KINDS and config.sweep]
+
+    def pick(
+        fresh: dict[str, FilterEvaluation], rows: str, specs: Sequence[str]
+    ) -> list[FilterEvaluation]:
+        """The fresh evaluation of each spec, else (with --only) the saved one."""
+        if previous is None or not only:
+            return [fresh[spec] for spec in specs]
+        return [fresh.get(spec) or _kept(previous, rows, spec, world.name) for spec in specs]
+
+    table1 = pick(fresh1, "table1", order1)
+    table2 = pick(fresh2, "table2", list(config.sweep))
+    reference = pick(fresh_reference, "table2_reference", reference_specs)
+    if only and previous is not None:
+        renewed = sorted({e.row.filter for e in (*fresh1.values(), *fresh2.values())})
+        notes.append(
+            f"{', '.join(renewed)} evaluated on {now_iso()[:16].replace('T', ' ')} UTC "
+            f"(commit `{git_commit()[:10]}`); every other row is from the evaluation of "
+            f"{previous.created[:16].replace('T', ' ')} UTC (commit `{previous.git_commit[:10]}`)"
+        )
     load_after = _load_average()
     return WorldResults(
         world=world.name,
@@ -403,7 +531,7 @@ def evaluate_world(
         table2_reference=reference,
         checkpoints=summaries,
         missing=missing,
-        notes=notes,
+        notes=list(dict.fromkeys(notes)),
     )
 
 

@@ -36,6 +36,7 @@ from mepfrnn.results import (
     ResultsConfig,
     WorldResults,
     check_goals,
+    check_only,
     evaluate_world,
     load_results,
     paper_figures,
@@ -515,6 +516,12 @@ def shipped_world_names() -> list[str]:
     return sorted(names, key=lambda name: (rank.get(name, len(rank)), name))
 
 
+def saved_results(files_dir: Path, world: str) -> WorldResults | None:
+    """The world's saved results in ``files_dir`` (None when there are none)."""
+    path = Path(files_dir) / f"{world}.json"
+    return load_results(path) if path.is_file() else None
+
+
 def generate(
     worlds: Sequence[str] | None = None,
     config: ResultsConfig | None = None,
@@ -526,7 +533,9 @@ def generate(
     """Evaluate ``worlds`` (default: every shipped world), save each world's JSON as soon as
     it is done, then render the document from the saved results of every shipped world (so
     re-evaluating one world keeps the others' tables). ``ray_address`` (``""``: a local Ray)
-    evaluates the worlds as Ray tasks (mepfrnn.cluster) instead of one after the other."""
+    evaluates the worlds as Ray tasks (mepfrnn.cluster) instead of one after the other.
+    ``config.only`` re-evaluates only the rows it names, keeping each world's saved ones
+    (:func:`mepfrnn.results.evaluate_world`)."""
     config = config or ResultsConfig()
     docs_dir = Path(docs_dir)
     files_dir = docs_dir / FILES_DIR
@@ -540,6 +549,10 @@ def generate(
 
         require_matplotlib()
     fresh: dict[str, WorldResults] = {}
+    if config.only:
+        check_only(config)
+        if ray_address is not None:
+            raise MepfrnnError("--only re-evaluates rows of the saved results: leave out --ray")
     if ray_address is not None:
         from mepfrnn.cluster import evaluate_on_ray
 
@@ -547,7 +560,10 @@ def generate(
             world_models, config, ray_address or None
         )
     else:
-        evaluations = (evaluate_world(world, config, log) for world in world_models)
+        evaluations = (
+            evaluate_world(world, config, log, saved_results(files_dir, world.name))
+            for world in world_models
+        )
     for results in evaluations:  # each world saved as soon as it is done
         try:
             atomic_write_text(files_dir / f"{results.world}.json", results_json(results))

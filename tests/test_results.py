@@ -305,3 +305,73 @@ def test_a_checkpoint_says_which_recipe_it_was_trained_with() -> None:
     assert recipe_of({**fast, "lr": 1e-3}) == "fast, lr 0.001"  # a model's own peak rate
     assert recipe_of({**fast, "optimizer": "rmsprop"}) == "custom"
     assert recipe_of({**paper, "warmup_steps": 5}) == "custom"
+
+
+def test_only_re_evaluates_the_named_rows_and_keeps_the_others(tmp_path: Path) -> None:
+    """``--only KIND`` after retraining one model: its rows are evaluated again, every other row
+    comes from the saved JSON (here tampered with, so a kept row is seen to be kept), and a
+    note says which rows are new. Saved rows that no longer match refuse, naming why."""
+    import json
+    import shutil
+
+    root = tmp_path / "ckpt" / "world10"
+    for kind in ("mepfrnn", "pfrnn"):
+        shutil.copytree(REPO / "checkpoints" / "equal-budget" / "world10" / kind, root / kind)
+    docs = tmp_path / "docs"
+    config = ResultsConfig(
+        test_size=12,
+        sweep_test_size=5,
+        timing_trajectories=0,
+        checkpoints=tmp_path / "ckpt",
+        data_dir=tmp_path / "data",
+        models=("mepfrnn", "pfrnn"),
+        classical=("pf:50",),
+        sweep=("pf:50", "mkf:20"),
+    )
+    only = config.model_copy(update={"only": ("pfrnn",)})
+    with pytest.raises(MepfrnnError, match="evaluate the whole world first"):
+        generate(["world10"], only, docs, plot=False)
+    generate(["world10"], config, docs, plot=False)
+    path = docs / "results" / "world10.json"
+    first = load_results(path)
+    assert [e.row.filter for e in first.table1] == ["mePFRNN", "PFRNN", "PF (50)"]
+    assert [e.row.filter for e in first.table2_reference] == ["mePFRNN"]
+
+    saved = json.loads(path.read_text())
+    saved["table1"][1]["row"]["mse_c_mean"] = 999.0  # PFRNN: to be evaluated again
+    saved["table1"][2]["row"]["mse_c_mean"] = 777.0  # PF (50): to be kept
+    saved["table2"][1]["row"]["mse_c_mean"] = 555.0  # MKF (20): to be kept
+    path.write_text(json.dumps(saved))
+    generate(["world10"], only, docs, plot=False)
+    again = load_results(path)
+    assert [e.row.filter for e in again.table1] == ["mePFRNN", "PFRNN", "PF (50)"]
+    assert again.table1[1].row.mse_c_mean == pytest.approx(first.table1[1].row.mse_c_mean)
+    assert again.table1[0] == first.table1[0] and again.table2_reference == first.table2_reference
+    assert again.table1[2].row.mse_c_mean == 777.0 and again.table2[1].row.mse_c_mean == 555.0
+    assert len(again.notes) == 1 and again.notes[0].startswith("PFRNN evaluated on ")
+    assert f"evaluation of {first.created[:16].replace('T', ' ')} UTC" in again.notes[0]
+    assert "PFRNN evaluated on" in (docs / "results.md").read_text()
+
+    # A classical kind re-evaluates all its counts, in both tables.
+    generate(["world10"], config.model_copy(update={"only": ("pf",)}), docs, plot=False)
+    third = load_results(path)
+    assert third.table1[2].row.mse_c_mean == pytest.approx(first.table1[2].row.mse_c_mean)
+    assert third.table2[1].row.mse_c_mean == 555.0  # MKF kept still
+    assert third.notes[-1].startswith("PF (50) evaluated on ")
+
+    manifest = json.loads((root / "mepfrnn" / "manifest.json").read_text())
+    manifest["created"] = "2030-01-01T00:00:00+00:00"  # another mePFRNN than the saved row's
+    (root / "mepfrnn" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(MepfrnnError, match=r"re-evaluate it too \(--only mepfrnn\)"):
+        generate(["world10"], only, docs, plot=False)
+    bigger = only.model_copy(update={"test_size": 13})
+    with pytest.raises(MepfrnnError, match="test trajectories 12, this run 13"):
+        generate(["world10"], bigger, docs, plot=False)
+    with pytest.raises(MepfrnnError, match="--only heavy: not a filter of the tables"):
+        generate(["world10"], config.model_copy(update={"only": ("heavy",)}), docs, plot=False)
+    assert load_results(path) == third  # nothing written by a refused run
+
+
+def test_only_needs_all(capsys) -> None:
+    assert main(["evaluate", "--world", "world10", "--filter", "pf", "--only", "pf"]) == 2
+    assert "--only keeps rows of the saved --all results" in capsys.readouterr().err

@@ -11,7 +11,9 @@
   every filter), ``table2.md`` and ``table2.csv`` with ``--sweep``, and ``results.json`` (every
   row and per-step curve), each atomically, only after every filter has run.
 * ``--all`` instead regenerates ``docs/results.md`` and ``docs/results/`` for every shipped world
-  (or only ``--world``) from the shipped checkpoints: see :mod:`mepfrnn.results_doc`.
+  (or only ``--world``) from the shipped checkpoints: see :mod:`mepfrnn.results_doc`. With
+  ``--only KIND`` it re-evaluates only that filter's rows (after retraining one model) and keeps
+  the others from the saved ``docs/results/<world>.json``.
 """
 
 from __future__ import annotations
@@ -116,6 +118,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     group.add_argument("--docs", type=Path, default=DOCS_DIR, help=f"docs folder ({DOCS_DIR}/)")
     group.add_argument("--no-plot", action="store_true", help="skip the PNG plots")
     group.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="FILTER",
+        help="re-evaluate only this filter (a model kind such as heavygru, pf, mkf, or a spec "
+        "such as pf:10000; repeatable) and keep the other rows of the saved results",
+    )
+    group.add_argument(
         "--ray",
         nargs="?",
         const="",
@@ -132,6 +142,8 @@ def run(args: argparse.Namespace) -> int:
         return run_all(args)
     if args.ray is not None:
         raise MepfrnnError("--ray spreads the worlds of --all: give --all")
+    if args.only:
+        raise MepfrnnError("--only keeps rows of the saved --all results: give --all")
     if args.world is None:
         raise MepfrnnError("give --world WORLD (or --all for the tables of every shipped world)")
     if not args.filters and not args.sweep:
@@ -215,6 +227,7 @@ def run_all(args: argparse.Namespace) -> int:
         checkpoints=args.checkpoints or user_or_shipped("checkpoints"),
         data_dir=args.data_dir,
         device=str(resolve_device(args.device)),
+        only=tuple(args.only),
     )
     written = generate(
         [args.world] if args.world else None,
