@@ -96,6 +96,11 @@ class FilterEvaluation(BaseModel):
 
     row: ResultRow
     per_step_error: list[float]
+    evaluated: str | None = Field(
+        None,
+        description="'<UTC time> <commit>' of the run that made this row when it is older than "
+        "the results it sits in (kept by mepfrnn evaluate --all --only); None: made with them",
+    )
 
 
 Progress = Callable[[int, int], None]

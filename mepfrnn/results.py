@@ -367,6 +367,11 @@ def _kept(previous: WorldResults, rows: str, spec: str, world: str) -> FilterEva
     )
 
 
+def _stamped(evaluation: FilterEvaluation, stamp: str) -> FilterEvaluation:
+    """A kept row, marked with the run that made it (its own mark when it has one already)."""
+    return evaluation.model_copy(update={"evaluated": evaluation.evaluated or stamp})
+
+
 def _same_checkpoint(previous: WorldResults, summary: CheckpointSummary) -> None:
     """A kept neural row was evaluated on the checkpoint that is on disk now."""
     for saved in previous.checkpoints:
@@ -396,8 +401,9 @@ def evaluate_world(
     one-line :class:`MepfrnnError`); a missing one is listed in ``missing`` and left out.
     With ``config.only``, only the rows it names are evaluated and every other row is taken
     from ``previous`` (the world's saved results), which must have used the same test split
-    and settings, and, for a kept neural row, the checkpoint on disk now; a note says which
-    rows are new. Retraining one model then costs its own rows, not Table 2's 10 000 particles.
+    and settings, and, for a kept neural row, the checkpoint on disk now. A kept row carries
+    the time and commit of the run that made it (``FilterEvaluation.evaluated``). Retraining
+    one model then costs its own rows, not Table 2's 10 000 particles.
     """
     config = config or ResultsConfig()
     say = log or (lambda _: None)
@@ -406,6 +412,7 @@ def evaluate_world(
     sim = SimConfig()
     notes: list[str] = []
     only = config.only
+    stamp = ""  # with --only: '<created> <commit>' of the saved results, for the kept rows
     if only:
         check_only(config)
         if previous is None:
@@ -415,6 +422,7 @@ def evaluate_world(
             )
         _check_comparable(previous, world, config)
         notes = list(previous.notes)
+        stamp = f"{previous.created} {previous.git_commit}"
 
     neural: list[tuple[str, Filter]] = []
     order: list[tuple[str, str]] = []  # (spec, kind) of every neural row, in model order
@@ -495,18 +503,14 @@ def evaluate_world(
         """The fresh evaluation of each spec, else (with --only) the saved one."""
         if previous is None or not only:
             return [fresh[spec] for spec in specs]
-        return [fresh.get(spec) or _kept(previous, rows, spec, world.name) for spec in specs]
+        return [
+            fresh.get(spec) or _stamped(_kept(previous, rows, spec, world.name), stamp)
+            for spec in specs
+        ]
 
     table1 = pick(fresh1, "table1", order1)
     table2 = pick(fresh2, "table2", list(config.sweep))
     reference = pick(fresh_reference, "table2_reference", reference_specs)
-    if only and previous is not None:
-        renewed = sorted({e.row.filter for e in (*fresh1.values(), *fresh2.values())})
-        notes.append(
-            f"{', '.join(renewed)} evaluated on {now_iso()[:16].replace('T', ' ')} UTC "
-            f"(commit `{git_commit()[:10]}`); every other row is from the evaluation of "
-            f"{previous.created[:16].replace('T', ' ')} UTC (commit `{previous.git_commit[:10]}`)"
-        )
     load_after = _load_average()
     return WorldResults(
         world=world.name,

@@ -342,9 +342,38 @@ def world_markdown(results: WorldResults, files: Path, plotted: bool) -> str:
     )
     if results.checkpoints:
         parts.append("### Checkpoints\n\n" + checkpoints_markdown(results))
-    for note in results.notes:
+    for note in [*results.notes, *provenance_notes(results)]:
         parts.append(f"Note: {note}.\n")
     return "\n".join(parts)
+
+
+def _when(stamp: str) -> str:
+    """'2026-12-22 06:26 UTC (commit `c58b402919`)' from '<ISO time> <commit>'."""
+    created, _, commit = stamp.partition(" ")
+    return f"{created[:16].replace('T', ' ')} UTC (commit `{commit[:10]}`)"
+
+
+def provenance_notes(results: WorldResults) -> list[str]:
+    """When rows kept by ``--only`` were made: one note for the whole world, naming the rows
+    of each earlier run and saying the rest are from the results' own run."""
+    earlier: dict[str, list[str]] = {}
+    rows = (*results.table1, *results.table2, *results.table2_reference)
+    for evaluation in rows:
+        if evaluation.evaluated:
+            names = earlier.setdefault(evaluation.evaluated, [])
+            if evaluation.row.filter not in names:
+                names.append(evaluation.row.filter)
+    if not earlier:
+        return []
+    newer = [e.row.filter for e in rows if not e.evaluated]
+    runs = "; ".join(
+        f"{', '.join(names)} on {_when(stamp)}" for stamp, names in sorted(earlier.items())
+    )
+    return [
+        f"the rows come from more than one run (`mepfrnn evaluate --all --only` re-evaluates a "
+        f"retrained model's rows and keeps the others): {runs}; "
+        f"{', '.join(dict.fromkeys(newer))} on {_when(f'{results.created} {results.git_commit}')}"
+    ]
 
 
 def document_block(worlds: Sequence[WorldResults], files: Path, plotted: set[str]) -> str:

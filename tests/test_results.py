@@ -309,8 +309,9 @@ def test_a_checkpoint_says_which_recipe_it_was_trained_with() -> None:
 
 def test_only_re_evaluates_the_named_rows_and_keeps_the_others(tmp_path: Path) -> None:
     """``--only KIND`` after retraining one model: its rows are evaluated again, every other row
-    comes from the saved JSON (here tampered with, so a kept row is seen to be kept), and a
-    note says which rows are new. Saved rows that no longer match refuse, naming why."""
+    comes from the saved JSON (here tampered with, so a kept row is seen to be kept), marked
+    with the run that made it, and the document says which rows come from which run. Saved
+    rows that no longer match refuse, naming why."""
     import json
     import shutil
 
@@ -346,18 +347,26 @@ def test_only_re_evaluates_the_named_rows_and_keeps_the_others(tmp_path: Path) -
     again = load_results(path)
     assert [e.row.filter for e in again.table1] == ["mePFRNN", "PFRNN", "PF (50)"]
     assert again.table1[1].row.mse_c_mean == pytest.approx(first.table1[1].row.mse_c_mean)
-    assert again.table1[0] == first.table1[0] and again.table2_reference == first.table2_reference
+    kept = again.table1[0].model_copy(update={"evaluated": None})
+    assert kept == first.table1[0]  # mePFRNN: kept as it was, marked with its run
+    assert again.table2_reference[0].row == first.table2_reference[0].row
     assert again.table1[2].row.mse_c_mean == 777.0 and again.table2[1].row.mse_c_mean == 555.0
-    assert len(again.notes) == 1 and again.notes[0].startswith("PFRNN evaluated on ")
-    assert f"evaluation of {first.created[:16].replace('T', ' ')} UTC" in again.notes[0]
-    assert "PFRNN evaluated on" in (docs / "results.md").read_text()
+    first_run = f"{first.created} {first.git_commit}"
+    assert [e.evaluated for e in again.table1] == [first_run, None, first_run]
+    assert [e.evaluated for e in again.table2] == [first_run, first_run]
+    text = (docs / "results.md").read_text()
+    when = f"{first.created[:16].replace('T', ' ')} UTC (commit `{first.git_commit[:10]}`)"
+    assert f"mePFRNN, PF (50), MKF (20) on {when}; PFRNN on " in text
 
-    # A classical kind re-evaluates all its counts, in both tables.
+    # A classical kind re-evaluates all its counts, in both tables; a row kept twice keeps
+    # the time of the run that made it.
     generate(["world10"], config.model_copy(update={"only": ("pf",)}), docs, plot=False)
     third = load_results(path)
     assert third.table1[2].row.mse_c_mean == pytest.approx(first.table1[2].row.mse_c_mean)
     assert third.table2[1].row.mse_c_mean == 555.0  # MKF kept still
-    assert third.notes[-1].startswith("PF (50) evaluated on ")
+    second_run = f"{again.created} {again.git_commit}"
+    assert [e.evaluated for e in third.table1] == [first_run, second_run, None]
+    assert [e.evaluated for e in third.table2] == [None, first_run]
 
     manifest = json.loads((root / "mepfrnn" / "manifest.json").read_text())
     manifest["created"] = "2030-01-01T00:00:00+00:00"  # another mePFRNN than the saved row's
