@@ -531,6 +531,15 @@ def test_recipe_world_filter_and_cpu_budget_completion(tmp_path: Path, tiny_kind
     assert main([*base, "--resume", "--minutes", "5"]) == 0  # another pass: nothing left
     assert "already complete, skipped" in capsys.readouterr().out
 
+    # A finished run shipped without last.pt (its log says the budget is spent) is complete
+    # too: --resume skips it and never trains it again over its weights.
+    run = root / "tiny6" / "tiny"
+    (run / "last.pt").unlink()
+    before = {path.name: path.read_bytes() for path in run.iterdir()}
+    assert main([*base, "--resume", "--minutes", "5"]) == 0
+    assert "already complete, skipped" in capsys.readouterr().out
+    assert {path.name: path.read_bytes() for path in run.iterdir()} == before
+
 
 def test_a_second_writer_of_a_run_folder_is_refused(tmp_path: Path, tiny_kinds) -> None:
     from filelock import FileLock

@@ -31,7 +31,7 @@ from typing import Any
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from mepfrnn.checkpoint import CHECKPOINTS_DIR, model_class
+from mepfrnn.checkpoint import CHECKPOINTS_DIR, MANIFEST_NAME, model_class
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.models.base import bfloat16_pays
 from mepfrnn.paths import shipped
@@ -41,11 +41,13 @@ from mepfrnn.text import counted
 from mepfrnn.train import (
     FAST_RECIPE,
     LAST_NAME,
+    METRICS_NAME,
     EpochMetrics,
     RunBusy,
     TrainConfig,
     TrainResult,
     has_run,
+    read_metrics,
     read_run,
     train,
 )
@@ -353,7 +355,11 @@ def run_job(job: Job, stop: threading.Event, quiet: bool, force: bool) -> TrainR
 
 def is_complete(job: Job) -> bool:
     """A recipe run needs no more training: it reached its epochs, or it ended by the same time
-    budget it has now."""
+    budget it has now. A finished run may be shipped without ``last.pt`` (its weights, manifest
+    and log are the result; the optimizer state of a spent schedule is of no use, and a
+    HeavyGRU's is 20 MB): then its log says whether it is done."""
+    if not (job.out / LAST_NAME).is_file():
+        return _logged_complete(job)
     info = read_run(job.out)
     if info.epoch >= job.config.epochs:
         return True
@@ -362,10 +368,24 @@ def is_complete(job: Job) -> bool:
     return info.stop_reason == "budget" and info.train_config.get("minutes") == job.config.minutes
 
 
+def _logged_complete(job: Job) -> bool:
+    """``is_complete`` from the metrics log, for a checkpoint without ``last.pt``."""
+    if not (job.out / MANIFEST_NAME).is_file():
+        return False
+    lines = read_metrics(job.out / METRICS_NAME)
+    if not lines:
+        return False
+    last = lines[-1]
+    if last.epoch >= job.config.epochs:
+        return True
+    spent = last.cpu_seconds if last.cpu_seconds is not None else last.seconds
+    return job.config.budget_minutes is not None and spent >= job.config.budget_minutes * 60.0
+
+
 def run_jobs(jobs: list[Job], args: argparse.Namespace) -> int:
     with stop_on_signals() as stop:
         for job in jobs:
-            if args.recipe and job.resume and is_complete(job):
+            if args.recipe and args.resume and is_complete(job):
                 print(f"{job.out}: already complete, skipped", flush=True)
                 continue
             try:
@@ -409,7 +429,7 @@ def run_jobs_on_ray(jobs: list[Job], args: argparse.Namespace) -> int:
     require_ray()  # a missing extra is one line before anything else happens
     runs = []
     for job in jobs:
-        if job.resume and is_complete(job):
+        if args.resume and is_complete(job):
             print(f"{job.out}: already complete, skipped", flush=True)
             continue
         runs.append(RayRun(job.world, job.kind, job.config, job.out, job.resume))
