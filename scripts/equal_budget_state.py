@@ -1,8 +1,8 @@
 """Print the equal-budget state table of docs/training.md from the runs' metrics logs.
 
 Each cell: CPU-minutes spent (split Intel + AMD by each epoch's `machine` field; epochs logged
-before that field existed count as Intel, except where HAND_SPLIT says otherwise), the best
-validation MSE_c and the epochs run; "done" once the run's budget is spent.
+before that field existed count as Intel), the best validation MSE_c and the epochs run;
+"done" once the run's budget is spent.
 Usage: .venv/bin/python scripts/equal_budget_state.py [recipes/equal-budget.json]
 """
 
@@ -11,10 +11,6 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-
-# world10's HeavyGRU trained its last epochs on the AMD machine in a process started before the
-# `machine` field existed: its Intel share, in CPU-minutes, is known from that session's notes.
-HAND_SPLIT: dict[tuple[str, str], float] = {("world10", "heavygru"): 17.8}
 
 
 def cell(run: dict, root: Path) -> str:
@@ -32,8 +28,7 @@ def cell(run: dict, root: Path) -> str:
         previous = row["cpu_seconds"] / 60
         if "AMD" in str(row.get("machine", "")):
             amd += spent
-    intel = HAND_SPLIT.get((run["world"], run["model"]), total - amd)
-    amd = total - intel
+    intel = total - amd
     best = min(row["val_mse_c"] for row in rows)
     done = "done, " if total >= run["budget_minutes"] else ""
     split = f" ({intel:.1f} + {amd:.1f})" if intel > 0.05 and amd > 0.05 else ""
