@@ -412,7 +412,6 @@ def evaluate_world(
     sim = SimConfig()
     notes: list[str] = []
     only = config.only
-    stamp = ""  # with --only: '<created> <commit>' of the saved results, for the kept rows
     if only:
         check_only(config)
         if previous is None:
@@ -422,7 +421,6 @@ def evaluate_world(
             )
         _check_comparable(previous, world, config)
         notes = list(previous.notes)
-        stamp = f"{previous.created} {previous.git_commit}"
 
     neural: list[tuple[str, Filter]] = []
     order: list[tuple[str, str]] = []  # (spec, kind) of every neural row, in model order
@@ -503,6 +501,7 @@ def evaluate_world(
         """The fresh evaluation of each spec, else (with --only) the saved one."""
         if previous is None or not only:
             return [fresh[spec] for spec in specs]
+        stamp = f"{previous.created} {previous.git_commit}"  # the saved run, for kept rows
         return [
             fresh.get(spec) or _stamped(_kept(previous, rows, spec, world.name), stamp)
             for spec in specs
