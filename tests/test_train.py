@@ -346,12 +346,22 @@ def test_shipped_recipe_names_exactly_the_shipped_checkpoints() -> None:
     for run in recipe.runs:  # equal budgets: one per world
         budgets.setdefault(run.world, set()).add((run.model_extra or {})["budget_minutes"])
     assert all(len(b) == 1 for b in budgets.values()), budgets
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "recipes").glob("*.json")), ids=lambda p: p.name)
+def test_every_shipped_recipe_builds_valid_configs(path: Path) -> None:
+    """A typo in any recipe (a field, a world, a model size) fails here, not hours into a run."""
+    recipe = load_recipe(path)
+    assert recipe.runs
+    outs = [str(run.out or f"{run.world}/{run.model}") for run in recipe.runs]
+    assert len(set(outs)) == len(outs), "two runs of one recipe share an out folder"
     for run in recipe.runs:
         get_world(run.world)
-        make_config(merge(recipe.defaults, run.model_extra or {}), f"{run.world}/{run.model}")
+        config = make_config(
+            merge(recipe.defaults, run.model_extra or {}), f"{run.world}/{run.model}"
+        )
         if run.model in models.MODEL_CLASSES:
-            cls = models.MODEL_CLASSES[run.model]
-            cls.Config(**make_config(merge(recipe.defaults, run.model_extra or {}), "").model_args)
+            models.MODEL_CLASSES[run.model].Config(**config.model_args)
 
 
 # --- kills and signals (real subprocesses) --------------------------------------------------
