@@ -184,17 +184,23 @@ def test_splice_keeps_hand_written_text() -> None:
             splice(broken, "T")
 
 
+def tiny_config(tmp_path: Path, **fields: object) -> ResultsConfig:
+    """A results run small enough for a test: 12 / 5 test trajectories, no checkpoints, one PF."""
+    defaults: dict[str, object] = {
+        "test_size": 12,
+        "sweep_test_size": 5,
+        "timing_trajectories": 1,
+        "checkpoints": tmp_path / "no-checkpoints",
+        "data_dir": tmp_path / "data",
+        "classical": ("pf:50",),
+        "sweep": ("pf:50",),
+    }
+    return ResultsConfig(**(defaults | fields))
+
+
 def test_generate_writes_the_document_and_keeps_other_worlds(tmp_path: Path) -> None:
     docs = tmp_path / "docs"
-    config = ResultsConfig(
-        test_size=12,
-        sweep_test_size=5,
-        timing_trajectories=1,
-        checkpoints=tmp_path / "no-checkpoints",
-        data_dir=tmp_path / "data",
-        classical=("pf:50", "mkf:10"),
-        sweep=("pf:50", "pf:300"),
-    )
+    config = tiny_config(tmp_path, classical=("pf:50", "mkf:10"), sweep=("pf:50", "pf:300"))
     written = generate(["world10"], config, docs, plot=False)
     names = {p.name for p in written}
     assert {"results.md", "world10-table1.csv", "world10-table2.csv", "goals.csv"} <= names
@@ -319,14 +325,11 @@ def test_only_re_evaluates_the_named_rows_and_keeps_the_others(tmp_path: Path) -
     for kind in ("mepfrnn", "pfrnn"):
         shutil.copytree(REPO / "checkpoints" / "equal-budget" / "world10" / kind, root / kind)
     docs = tmp_path / "docs"
-    config = ResultsConfig(
-        test_size=12,
-        sweep_test_size=5,
+    config = tiny_config(
+        tmp_path,
         timing_trajectories=0,
         checkpoints=tmp_path / "ckpt",
-        data_dir=tmp_path / "data",
         models=("mepfrnn", "pfrnn"),
-        classical=("pf:50",),
         sweep=("pf:50", "mkf:20"),
     )
     only = config.model_copy(update={"only": ("pfrnn",)})
