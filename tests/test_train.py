@@ -6,6 +6,7 @@ milliseconds. The real models, when registered, get one quick run each on world1
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import signal
@@ -22,7 +23,7 @@ import torch
 import mepfrnn.models as models
 from mepfrnn.checkpoint import MANIFEST_NAME, load_checkpoint, read_manifest
 from mepfrnn.cli import main
-from mepfrnn.commands.train import load_recipe, make_config, merge
+from mepfrnn.commands.train import load_recipe, recipe_jobs
 from mepfrnn.devices import machine_name
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.ssm import SimConfig
@@ -350,18 +351,17 @@ def test_shipped_recipe_names_exactly_the_shipped_checkpoints() -> None:
 
 @pytest.mark.parametrize("path", sorted((ROOT / "recipes").glob("*.json")), ids=lambda p: p.name)
 def test_every_shipped_recipe_builds_valid_configs(path: Path) -> None:
-    """A typo in any recipe (a field, a world, a model size) fails here, not hours into a run."""
-    recipe = load_recipe(path)
-    assert recipe.runs
-    outs = [str(run.out or f"{run.world}/{run.model}") for run in recipe.runs]
-    assert len(set(outs)) == len(outs), "two runs of one recipe share an out folder"
-    for run in recipe.runs:
-        get_world(run.world)
-        config = make_config(
-            merge(recipe.defaults, run.model_extra or {}), f"{run.world}/{run.model}"
-        )
-        if run.model in models.MODEL_CLASSES:
-            models.MODEL_CLASSES[run.model].Config(**config.model_args)
+    """A typo in any recipe (a field, a world, a model size, two runs sharing an out folder)
+    fails here, not hours into a run: the trainer's own validation of a recipe, plus the model
+    configs it leaves to model construction."""
+    args = argparse.Namespace(
+        recipe=path, recipe_world=None, out=None, resume=True, force=False, world=None, kind=None
+    )
+    jobs = recipe_jobs(args, {})
+    assert jobs
+    for job in jobs:
+        if job.kind in models.MODEL_CLASSES:
+            models.MODEL_CLASSES[job.kind].Config(**job.config.model_args)
 
 
 # --- kills and signals (real subprocesses) --------------------------------------------------
