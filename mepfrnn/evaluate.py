@@ -269,6 +269,64 @@ def evaluate_filter(
     return FilterEvaluation(row=row, per_step_error=[float(e) for e in per_step])
 
 
+class PairedDifference(BaseModel):
+    """MSE_c of one filter minus another's, trajectory by trajectory on the same runs.
+
+    Both filters see the same trajectories, so most of the spread between runs (easy and hard
+    starts) cancels in the difference: its standard error says whether two filters' Table 1
+    means differ by more than the choice of test trajectories. It says nothing about training
+    noise (another seed of the same recipe), which one checkpoint per model cannot measure.
+    """
+
+    first: str
+    second: str
+    trajectories: int
+    first_mse_c: float
+    second_mse_c: float
+    mean_difference: float = Field(
+        description="mean of first minus second (negative: first better)"
+    )
+    standard_error: float = Field(
+        description="of mean_difference: std of the differences / sqrt(n)"
+    )
+    first_better_share: float = Field(description="share of trajectories with first's MSE_c lower")
+
+    def summary(self) -> str:
+        """One line: the two means, the difference with its standard error and z."""
+        z = self.mean_difference / self.standard_error if self.standard_error > 0 else 0.0
+        return (
+            f"{self.first} {self.first_mse_c:.4g} vs {self.second} {self.second_mse_c:.4g} "
+            f"on {self.trajectories} trajectories: difference {self.mean_difference:+.4g} "
+            f"+- {self.standard_error:.2g} (paired standard error, z = {z:+.1f}); "
+            f"{self.first} lower on {100 * self.first_better_share:.0f}% of them"
+        )
+
+
+def paired_difference(
+    first: str, first_errors: torch.Tensor, second: str, second_errors: torch.Tensor
+) -> PairedDifference:
+    """:class:`PairedDifference` of two filters' per-trajectory MSE_c (``filter_errors``)."""
+    if first_errors.shape != second_errors.shape or first_errors.dim() != 1:
+        raise MepfrnnError(
+            f"paired errors need the same trajectories: {tuple(first_errors.shape)} against "
+            f"{tuple(second_errors.shape)}"
+        )
+    count = first_errors.numel()
+    if count < 2:
+        raise MepfrnnError(f"a paired standard error needs at least 2 trajectories, got {count}")
+    difference = first_errors.double() - second_errors.double()
+    return PairedDifference(
+        first=first,
+        second=second,
+        trajectories=count,
+        first_mse_c=float(first_errors.double().mean()),
+        second_mse_c=float(second_errors.double().mean()),
+        mean_difference=float(difference.mean()),
+        standard_error=float(difference.std() / count**0.5),
+        first_better_share=float((difference < 0).double().mean()),
+    )
+
+
 def evaluate_filters(
     filters: Sequence[Filter],
     trajectories: Trajectories,
