@@ -283,13 +283,15 @@ class PairedDifference(BaseModel):
     trajectories: int
     first_mse_c: float
     second_mse_c: float
-    mean_difference: float = Field(
-        description="mean of first minus second (negative: first better)"
-    )
     standard_error: float = Field(
         description="of mean_difference: std of the differences / sqrt(n)"
     )
     first_better_share: float = Field(description="share of trajectories with first's MSE_c lower")
+
+    @property
+    def mean_difference(self) -> float:
+        """Mean of first minus second (negative: first better): the difference of the means."""
+        return self.first_mse_c - self.second_mse_c
 
     def summary(self) -> str:
         """One line: the two means, the difference with its standard error and z."""
@@ -321,7 +323,6 @@ def paired_difference(
         trajectories=count,
         first_mse_c=float(first_errors.double().mean()),
         second_mse_c=float(second_errors.double().mean()),
-        mean_difference=float(difference.mean()),
         standard_error=float(difference.std() / count**0.5),
         first_better_share=float((difference < 0).double().mean()),
     )
