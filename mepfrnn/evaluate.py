@@ -316,13 +316,14 @@ def paired_difference(
     count = first_errors.numel()
     if count < 2:
         raise MepfrnnError(f"a paired standard error needs at least 2 trajectories, got {count}")
-    difference = first_errors.double() - second_errors.double()
+    first_errors, second_errors = first_errors.double(), second_errors.double()
+    difference = first_errors - second_errors
     return PairedDifference(
         first=first,
         second=second,
         trajectories=count,
-        first_mse_c=float(first_errors.double().mean()),
-        second_mse_c=float(second_errors.double().mean()),
+        first_mse_c=float(first_errors.mean()),
+        second_mse_c=float(second_errors.mean()),
         standard_error=float(difference.std() / count**0.5),
         first_better_share=float((difference < 0).double().mean()),
     )
