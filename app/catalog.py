@@ -51,12 +51,19 @@ class WorldCatalog:
         )
         self.min_beacons = int(min_beacons)
         self._lock = threading.Lock()
+        # One scan at a time, listing included: a scan that listed the folder before a file
+        # appeared must not finish after one that saw it and drop it from the list again.
+        self._scan_lock = threading.Lock()
         self._entries: dict[str, WorldEntry] = {}
         self.version = 0  # bumped whenever the set of files or their contents changes
         self.rescan()
 
     def rescan(self) -> bool:
         """Re-read changed files; True when anything changed since the last scan."""
+        with self._scan_lock:
+            return self._scan()
+
+    def _scan(self) -> bool:
         paths: dict[str, Path] = {}
         for directory in (*self.read_only, self.directory):
             if not directory.is_dir():
@@ -227,6 +234,7 @@ class CheckpointCatalog:
             if mine != Path(p).resolve() and mine not in Path(p).resolve().parents
         )
         self._lock = threading.Lock()
+        self._scan_lock = threading.Lock()  # one scan at a time, as in WorldCatalog
         self._stamp: tuple[Any, ...] | None = None
         self._fits: dict[str, list[CheckpointChoice]] = {}  # by world fingerprint
         self._checked: dict[Path, tuple[tuple[Any, ...], str | None]] = {}  # stamp, error
@@ -297,6 +305,10 @@ class CheckpointCatalog:
 
     def rescan(self, force: bool = False) -> bool:
         """Forget cached lists when a checkpoint appeared, vanished or changed."""
+        with self._scan_lock:
+            return self._scan(force)
+
+    def _scan(self, force: bool) -> bool:
         stamp = self._dir_stamp()
         with self._lock:
             if not force and stamp == self._stamp:

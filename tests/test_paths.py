@@ -3,6 +3,7 @@ own files come first and are written under the current folder, never into the pa
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import pytest
@@ -65,3 +66,28 @@ def test_lab_catalogs_list_read_only_folders_but_write_to_yours(tmp_path: Path) 
     choices = checkpoints.for_world(get_world("world10"), "mepfrnn")
     labels = [c.label(checkpoints.roots()) for c in choices]
     assert any(label.startswith("world10/mepfrnn ") for label in labels), labels
+
+
+def test_a_world_added_while_another_scan_runs_stays_listed(tmp_path: Path) -> None:
+    """The lab's folder monitor rescans while a tab saves a world: a scan that listed the folder
+    before the file appeared must not finish last and drop the new world (a CI failure)."""
+    worlds = WorldCatalog(tmp_path, min_beacons=5)
+    stop = threading.Event()
+
+    def monitor() -> None:
+        while not stop.wait(0.0005):  # the lab's monitor pauses between scans too
+            worlds.rescan()
+
+    scanners = [threading.Thread(target=monitor) for _ in range(2)]
+    for scanner in scanners:
+        scanner.start()
+    template = get_world("world10").to_json()
+    try:
+        for i in range(200):
+            name = f"saved{i}"
+            worlds.add_file(f"{name}.json", template.replace('"world10"', f'"{name}"').encode())
+            assert name in worlds.names(), f"{name} vanished after a concurrent scan"
+    finally:
+        stop.set()
+        for scanner in scanners:
+            scanner.join()
