@@ -90,7 +90,7 @@ def test_kidnap_poses_and_commanded_steps() -> None:
     here = np.array([1.5, 1.5])
     for seed in range(20):
         pose = kidnap_pose(world, seed, here)
-        assert bool(tensors.is_free(torch.tensor([pose[:2]], dtype=torch.float32))[0])
+        assert bool(tensors.is_free(torch.as_tensor(pose[None, :2], dtype=torch.float32))[0])
         assert np.linalg.norm(pose[:2] - here) >= 3.0 and -np.pi <= pose[2] <= np.pi
     np.testing.assert_array_equal(kidnap_pose(world, 4, here), kidnap_pose(world, 4, here))
     sim = SimConfig()
