@@ -32,15 +32,34 @@ def resolve_device(name: str) -> torch.device:
 
 
 def machine_name() -> str:
-    """The CPU model and core count, e.g. 'AMD EPYC, 2 cores', written beside each epoch of a
-    training run: CPU-minute budgets resumed on another machine buy different amounts of work,
-    and the log says which minutes ran where."""
-    name = ""
+    """The CPU model, core count and matmul instruction set, e.g. 'AMD EPYC, 2 cores, AVX2',
+    written beside each epoch of a training run: CPU-minute budgets resumed on another machine
+    buy different amounts of work (two 2-core AMD EPYCs of this project's sessions differ 3-4x
+    per training epoch: AVX2 against AVX-512 BF16), and the log says which minutes ran where."""
+    name, flags = "", set()
     try:
         for line in Path("/proc/cpuinfo").read_text(errors="replace").splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and not name:
+                name = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
     except OSError:
         pass
-    return f"{name or platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+    label = f"{name or platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+    isa = matmul_isa(flags)
+    return f"{label}, {isa}" if isa else label
+
+
+def matmul_isa(flags: set[str]) -> str:
+    """The widest matmul instruction set among a CPU's ``/proc/cpuinfo`` flags ('' if none
+    known): AMX, AVX-512 BF16 (native bfloat16), AVX-512, AVX2."""
+    for flag, isa in (
+        ("amx_bf16", "AMX"),
+        ("avx512_bf16", "AVX-512 BF16"),
+        ("avx512f", "AVX-512"),
+        ("avx2", "AVX2"),
+    ):
+        if flag in flags:
+            return isa
+    return ""

@@ -1,8 +1,8 @@
 """Print the equal-budget state table of docs/training.md from the runs' metrics logs.
 
-Each cell: CPU-minutes spent (split Intel + AMD by each epoch's `machine` field; epochs logged
-before that field existed count as Intel), the best validation MSE_c and the epochs run;
-"done" once the run's budget is spent.
+Each cell: CPU-minutes spent, split by the machine each epoch ran on where a run ran on more
+than one (its `machine` field; see `machine_kind`), the best validation MSE_c and the epochs
+run; "done" once the run's budget is spent.
 Usage: .venv/bin/python scripts/equal_budget_state.py [recipes/equal-budget.json]
 """
 
@@ -11,6 +11,21 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+
+
+def machine_kind(row: dict) -> str:
+    """Which of the project's machines an epoch ran on. Labels written since 2026-12-24 end in
+    the CPU's matmul instruction set (``devices.machine_name``). Older ones say only the model:
+    no label (logged before the field existed) is the Intel AMX machine; an AMD EPYC is the
+    AVX2 one, unless its matmuls ran bfloat16, which only the AVX-512 BF16 EPYC (from
+    2026-12-24 15:44 UTC) does natively."""
+    machine = str(row.get("machine") or "")
+    for isa, kind in (("AVX-512 BF16", "BF16"), ("AVX2", "AVX2"), ("AMX", "Intel")):
+        if machine.endswith(isa):
+            return kind
+    if "AMD" in machine:
+        return "BF16" if row.get("matmul_precision") == "bfloat16" else "AVX2"
+    return "Intel"
 
 
 def cell(run: dict, root: Path) -> str:
@@ -22,16 +37,16 @@ def cell(run: dict, root: Path) -> str:
     if not rows:
         return "not started"
     total = rows[-1]["cpu_seconds"] / 60
-    amd, previous = 0.0, 0.0
+    minutes: dict[str, float] = {}
+    previous = 0.0
     for row in rows:
-        spent = row["cpu_seconds"] / 60 - previous
+        kind = machine_kind(row)
+        minutes[kind] = minutes.get(kind, 0.0) + row["cpu_seconds"] / 60 - previous
         previous = row["cpu_seconds"] / 60
-        if "AMD" in str(row.get("machine", "")):
-            amd += spent
-    intel = total - amd
+    parts = [f"{kind} {spent:.1f}" for kind, spent in minutes.items() if spent > 0.05]
+    split = f" ({' + '.join(parts)})" if len(parts) > 1 else ""
     best = min(row["val_mse_c"] for row in rows)
     done = "done, " if total >= run["budget_minutes"] else ""
-    split = f" ({intel:.1f} + {amd:.1f})" if intel > 0.05 and amd > 0.05 else ""
     return f"{done}{total:.1f}{split}, {best:.2f}, {rows[-1]['epoch']} ep"
 
 
