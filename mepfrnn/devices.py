@@ -36,6 +36,14 @@ def machine_name() -> str:
     written beside each epoch of a training run: CPU-minute budgets resumed on another machine
     buy different amounts of work (two 2-core AMD EPYCs of this project's sessions differ 3-4x
     per training epoch: AVX2 against AVX-512 BF16), and the log says which minutes ran where."""
+    name, flags = cpu_info()
+    label = f"{name or platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+    isa = matmul_isa(flags)
+    return f"{label}, {isa}" if isa else label
+
+
+def cpu_info() -> tuple[str, set[str]]:
+    """The first CPU's model name and flags from ``/proc/cpuinfo`` ('' and none where absent)."""
     name, flags = "", set()
     try:
         for line in Path("/proc/cpuinfo").read_text(errors="replace").splitlines():
@@ -46,9 +54,7 @@ def machine_name() -> str:
                 flags = set(value.split())
     except OSError:
         pass
-    label = f"{name or platform.processor() or platform.machine()}, {os.cpu_count()} cores"
-    isa = matmul_isa(flags)
-    return f"{label}, {isa}" if isa else label
+    return name, flags
 
 
 def matmul_isa(flags: set[str]) -> str:

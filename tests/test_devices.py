@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from mepfrnn.devices import machine_name, matmul_isa
+from mepfrnn.devices import cpu_info, machine_name, matmul_isa
 
 
 @pytest.mark.parametrize(
@@ -24,18 +24,9 @@ def test_the_widest_matmul_instruction_set_is_named(flags: str, isa: str) -> Non
 
 
 def test_the_machine_label_names_this_cpus_instruction_set() -> None:
-    cpuinfo = Path("/proc/cpuinfo")
-    if not cpuinfo.exists():
+    if not Path("/proc/cpuinfo").exists():
         pytest.skip("no /proc/cpuinfo")
-    flags = next(
-        (
-            set(line.split(":", 1)[1].split())
-            for line in cpuinfo.read_text().splitlines()
-            if line.startswith("flags")
-        ),
-        set(),
-    )
     label = machine_name()
     assert label.split(", ")[1].endswith("cores")
-    isa = matmul_isa(flags)
+    isa = matmul_isa(cpu_info()[1])
     assert label.endswith(f", {isa}") if isa else label.endswith("cores")
