@@ -98,7 +98,8 @@ class FilterEvaluation(BaseModel):
     per_step_error: list[float]
     evaluated: str | None = Field(
         None,
-        description="'<UTC time> <commit>' of the run that made this row when it is older than "
+        description="'<UTC time> <commit>[ <machine>]' of the run that made this row when it "
+        "is older than "
         "the results it sits in (kept by mepfrnn evaluate --all --only); None: made with them",
     )
 

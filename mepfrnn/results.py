@@ -41,6 +41,7 @@ from mepfrnn.checkpoint import (
     read_manifest,
 )
 from mepfrnn.data import DATA_DIR, load_or_simulate
+from mepfrnn.devices import machine_name
 from mepfrnn.errors import MepfrnnError, describe_validation_error
 from mepfrnn.evaluate import (
     DEFAULT_BATCH_SIZE,
@@ -228,6 +229,11 @@ class WorldResults(BaseModel):
     seconds: float = Field(description="wall time of the whole evaluation")
     created: str
     git_commit: str
+    machine: str | None = Field(
+        None,
+        description="machine_name() of the machine it ran on, which the Time column depends "
+        "on (None: not recorded, results made before 2026-12-24)",
+    )
     table1: list[FilterEvaluation]
     table2: list[FilterEvaluation]
     table2_reference: list[FilterEvaluation] = Field(
@@ -236,6 +242,11 @@ class WorldResults(BaseModel):
     checkpoints: list[CheckpointSummary]
     missing: list[str] = Field(description="Table 1 kinds without a shipped checkpoint")
     notes: list[str] = Field(default_factory=list)
+
+    @property
+    def stamp(self) -> str:
+        """'<UTC time> <commit>[ <machine>]': what a row kept by ``--only`` carries."""
+        return " ".join(part for part in (self.created, self.git_commit, self.machine) if part)
 
     def row(self, kind: str, table: Literal[1, 2, "reference"] = 1) -> ResultRow | None:
         """The row of ``kind`` (a neural kind, or ``pf``/``mkf`` with ``:N`` for a count)."""
@@ -501,7 +512,7 @@ def evaluate_world(
         """The fresh evaluation of each spec, else (with --only) the saved one."""
         if previous is None or not only:
             return [fresh[spec] for spec in specs]
-        stamp = f"{previous.created} {previous.git_commit}"  # the saved run, for kept rows
+        stamp = previous.stamp  # the saved run, for kept rows
         return [
             fresh.get(spec) or _stamped(_kept(previous, rows, spec, world.name), stamp)
             for spec in specs
@@ -529,6 +540,7 @@ def evaluate_world(
         seconds=time.perf_counter() - started,
         created=now_iso(),
         git_commit=git_commit(),
+        machine=machine_name(),
         table1=table1,
         table2=table2,
         table2_reference=reference,

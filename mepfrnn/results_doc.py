@@ -284,6 +284,7 @@ def settings_markdown(worlds: Sequence[WorldResults]) -> str:
                 f"{r.seconds / 60:.1f}",
                 r.created,
                 f"`{r.git_commit[:10]}`",
+                r.machine or "not recorded",
             ]
         )
     header = [
@@ -297,6 +298,7 @@ def settings_markdown(worlds: Sequence[WorldResults]) -> str:
         "Run (min)",
         "Created (UTC)",
         "Commit",
+        "Machine",
     ]
     return markdown_table(header, lines)
 
@@ -348,9 +350,11 @@ def world_markdown(results: WorldResults, files: Path, plotted: bool) -> str:
 
 
 def _when(stamp: str) -> str:
-    """'2026-12-22 06:26 UTC (commit `c58b402919`)' from '<ISO time> <commit>'."""
-    created, _, commit = stamp.partition(" ")
-    return f"{created[:16].replace('T', ' ')} UTC (commit `{commit[:10]}`)"
+    """'2026-12-22 06:26 UTC (commit `c58b402919`, AMD EPYC, 2 cores, AVX2)' from
+    '<ISO time> <commit>[ <machine>]' (:attr:`WorldResults.stamp`)."""
+    created, commit, *machine = stamp.split(" ", 2)
+    where = "".join(f", {name}" for name in machine)
+    return f"{created[:16].replace('T', ' ')} UTC (commit `{commit[:10]}`{where})"
 
 
 def provenance_notes(results: WorldResults) -> list[str]:
@@ -372,7 +376,7 @@ def provenance_notes(results: WorldResults) -> list[str]:
     return [
         f"the rows come from more than one run (`mepfrnn evaluate --all --only` re-evaluates a "
         f"retrained model's rows and keeps the others): {runs}; "
-        f"{', '.join(dict.fromkeys(newer))} on {_when(f'{results.created} {results.git_commit}')}"
+        f"{', '.join(dict.fromkeys(newer))} on {_when(results.stamp)}"
     ]
 
 

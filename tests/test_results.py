@@ -10,6 +10,7 @@ import torch
 from conftest import REPO
 
 from mepfrnn.cli import main
+from mepfrnn.devices import machine_name
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.evaluate import FilterEvaluation, ResultRow
 from mepfrnn.kinds import NEURAL_KINDS
@@ -21,7 +22,7 @@ from mepfrnn.results import (
     load_results,
     paper_figures,
 )
-from mepfrnn.results_doc import END, START, generate, splice
+from mepfrnn.results_doc import END, START, _when, generate, splice
 
 
 @pytest.fixture(autouse=True)
@@ -354,12 +355,18 @@ def test_only_re_evaluates_the_named_rows_and_keeps_the_others(tmp_path: Path) -
     assert kept == first.table1[0]  # mePFRNN: kept as it was, marked with its run
     assert again.table2_reference[0].row == first.table2_reference[0].row
     assert again.table1[2].row.mse_c_mean == 777.0 and again.table2[1].row.mse_c_mean == 555.0
-    first_run = f"{first.created} {first.git_commit}"
+    assert first.machine == machine_name()  # the Time column depends on it
+    first_run = first.stamp
+    assert first_run == f"{first.created} {first.git_commit} {first.machine}"
     assert [e.evaluated for e in again.table1] == [first_run, None, first_run]
     assert [e.evaluated for e in again.table2] == [first_run, first_run]
     text = (docs / "results.md").read_text()
-    when = f"{first.created[:16].replace('T', ' ')} UTC (commit `{first.git_commit[:10]}`)"
+    when = (
+        f"{first.created[:16].replace('T', ' ')} UTC (commit `{first.git_commit[:10]}`, "
+        f"{first.machine})"
+    )
     assert f"mePFRNN, PF (50), MKF (20) on {when}; PFRNN on " in text
+    assert f"| `{again.git_commit[:10]}` | {machine_name()} |" in text  # the settings table
 
     # A classical kind re-evaluates all its counts, in both tables; a row kept twice keeps
     # the time of the run that made it.
@@ -367,7 +374,7 @@ def test_only_re_evaluates_the_named_rows_and_keeps_the_others(tmp_path: Path) -
     third = load_results(path)
     assert third.table1[2].row.mse_c_mean == pytest.approx(first.table1[2].row.mse_c_mean)
     assert third.table2[1].row.mse_c_mean == 555.0  # MKF kept still
-    second_run = f"{again.created} {again.git_commit}"
+    second_run = again.stamp
     assert [e.evaluated for e in third.table1] == [first_run, second_run, None]
     assert [e.evaluated for e in third.table2] == [None, first_run]
 
@@ -382,6 +389,17 @@ def test_only_re_evaluates_the_named_rows_and_keeps_the_others(tmp_path: Path) -
     with pytest.raises(MepfrnnError, match="--only heavy: not a filter of the tables"):
         generate(["world10"], config.model_copy(update={"only": ("heavy",)}), docs, plot=False)
     assert load_results(path) == third  # nothing written by a refused run
+
+
+def test_a_row_says_when_and_where_it_was_made() -> None:
+    """Rows kept from runs made before machines were recorded say when and at which commit;
+    newer ones also name the machine, which their Time column depends on."""
+    assert _when("2026-12-22T06:26:40+00:00 c58b402919ab") == (
+        "2026-12-22 06:26 UTC (commit `c58b402919`)"
+    )
+    assert _when("2026-12-24T18:57:54+00:00 8c654e615f00 AMD EPYC, 2 cores, AVX-512 BF16") == (
+        "2026-12-24 18:57 UTC (commit `8c654e615f`, AMD EPYC, 2 cores, AVX-512 BF16)"
+    )
 
 
 def test_only_needs_all(capsys) -> None:
