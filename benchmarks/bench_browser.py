@@ -20,9 +20,11 @@ The figures, each printed on its own line:
 * ``connected`` and ``tab built``, parts of ``first step``: seconds from ``page.goto`` to the
   page's websocket reaching the server (viser's client has loaded), and to the server having
   built the tab (GUI, filters, the first step drawn and sent, the extension panels);
-* ``empty viser page``: the floor under ``first step`` on this machine, measured in the same
-  run and browser (after the lab, so with the browser warm): seconds from ``page.goto`` to a
-  bare viser server's page showing one line of text that it sends on connect.
+* ``empty viser page``: the floor under ``first step`` on this machine: seconds from
+  ``page.goto`` to a bare viser server's page showing one line of text that it sends on
+  connect, measured twice in the same run: as the first page of a freshly launched browser of
+  its own (the floor under the cold ``first step``), and in the lab's browser after the lab
+  (the browser's processes warm, the new server's origin not cached).
 
     .venv/bin/python benchmarks/bench_browser.py [--world world27] [--steps 60] [--json]
 
@@ -71,6 +73,20 @@ def _live(page, tab, steps: int) -> float:  # type: ignore[no-untyped-def]
     return steps / (time.perf_counter() - start)
 
 
+def _launch(playwright, profile: Path):  # type: ignore[no-untyped-def]
+    """A freshly launched headless Chromium with its own new profile, left idle a moment (as
+    a browser the user started before typing the address) so its start-up is not timed."""
+    context = playwright.chromium.launch_persistent_context(
+        str(profile),
+        executable_path=str(CHROMIUM),
+        headless=True,
+        args=ARGS,
+        viewport={"width": 1600, "height": 1000},
+    )
+    time.sleep(2.0)
+    return context
+
+
 def _empty_page(context) -> float:  # type: ignore[no-untyped-def]
     """Seconds until a bare viser server's page shows the one line it sends on connect."""
     import viser
@@ -110,17 +126,14 @@ def main() -> None:
         )
         try:
             with sync_playwright() as playwright:
-                context = playwright.chromium.launch_persistent_context(
-                    str(Path(tmp) / "profile"),
-                    executable_path=str(CHROMIUM),
-                    headless=True,
-                    args=ARGS,
-                    viewport={"width": 1600, "height": 1000},
-                )
-                page = context.new_page()
                 # As ``mepfrnn serve``, which prints the address once the server is warm.
                 lab.warm.wait(120)
                 results["server_warm_up_s"] = time.perf_counter() - started
+                fresh = _launch(playwright, Path(tmp) / "empty-profile")
+                results["empty_viser_page_cold_s"] = _empty_page(fresh)
+                fresh.close()
+                context = _launch(playwright, Path(tmp) / "profile")
+                page = context.new_page()
                 connected: list[float] = []
                 lab.server.on_client_connect(lambda _: connected.append(time.perf_counter()))
                 start = time.perf_counter()
@@ -160,8 +173,9 @@ def main() -> None:
     print(
         f"first step {results['first_step_s']:.2f} s after page load (target <= 2 s; "
         f"connected after {results['connected_s']:.2f} s, tab built after "
-        f"{results['tab_built_s']:.2f} s; an empty viser page shows its "
-        f"text after {results['empty_viser_page_s']:.2f} s)"
+        f"{results['tab_built_s']:.2f} s; an empty viser page shows its text after "
+        f"{results['empty_viser_page_cold_s']:.2f} s as a fresh browser's first page, "
+        f"{results['empty_viser_page_s']:.2f} s in the lab's browser after the lab)"
     )
     warm = results["first_step_warm_s"]
     print(f"first step {warm:.2f} s after a second page load (warm browser)")
