@@ -49,6 +49,7 @@ from mepfrnn.lab.geometry import (
 from mepfrnn.lab.panels import Panel, register_panel
 from mepfrnn.lab.scene import (
     Style,
+    add_arrows,
     add_beacons,
     add_border,
     add_floor,
@@ -685,21 +686,14 @@ class EditorPanel(Panel):
         if twins is None or not len(twins):
             scene.remove_by_name(self.node("draft/twins"))
         else:
-            scene.add_batched_meshes_simple(
+            add_arrows(
+                scene,
                 self.node("draft/twins"),
-                ARROW_VERTICES * (0.7 * self._unit),
-                ARROW_FACES,
-                batched_wxyzs=yaw_wxyz(twins[:, 2]),
-                batched_positions=np.concatenate(
-                    [twins[:, :2], np.full((len(twins), 1), POSE_Z)], axis=1
-                ),
-                batched_colors=GHOST_COLOR,
-                batched_opacities=np.full(len(twins), 0.5),
-                lod="off",
-                side="double",
-                flat_shading=True,
-                cast_shadow=False,
-                receive_shadow=False,
+                0.7 * self._unit,
+                yaw_wxyz(twins[:, 2]),
+                np.concatenate([twins[:, :2], np.full((len(twins), 1), POSE_Z)], axis=1),
+                GHOST_COLOR,
+                opacities=np.full(len(twins), 0.5),
             )
 
     # --- scene events (viser's threads): queued, applied in order by the input thread -------

@@ -50,15 +50,7 @@ class Trajectory:
     ) -> Trajectory:
         """Simulate one trajectory; ``start`` (x, y, heading) fixes the start pose."""
         start_tensor = None if start is None else torch.as_tensor(start, dtype=torch.float32)
-        sims = simulate(world, 1, sim, seed=seed, start=start_tensor)
-        return cls(
-            seed=seed,
-            start=sims.starts[0].numpy().astype(np.float64),
-            states=sims.states[0].numpy().astype(np.float64),
-            motions=sims.motions,
-            measurements=sims.measurements,
-            truth=sims.states,
-        )
+        return cls.from_batch(simulate(world, 1, sim, seed=seed, start=start_tensor), seed)
 
     @classmethod
     def from_batch(

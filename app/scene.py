@@ -229,19 +229,14 @@ class _FilterNodes:
         positions = np.concatenate([p[:, :2], np.full((len(p), 1), self.z)], axis=1)
         wxyzs = yaw_wxyz(p[:, 2])
         if self.cloud is None:
-            self.cloud = self.scene.add_batched_meshes_simple(
+            self.cloud = add_arrows(
+                self.scene,
                 f"{self.root}/cloud",
-                ARROW_VERTICES * self.style.particle,
-                ARROW_FACES,
-                batched_wxyzs=wxyzs,
-                batched_positions=positions,
-                batched_scales=scale,
-                batched_colors=colors,
-                lod="off",
-                side="double",
-                flat_shading=True,
-                cast_shadow=False,
-                receive_shadow=False,
+                self.style.particle,
+                wxyzs,
+                positions,
+                colors,
+                scales=scale,
             )
             self.cloud_size = len(p)
             return
@@ -306,6 +301,36 @@ def add_border(
         rectangle_outline(width, height, z),
         BORDER_COLOR,
         thickness=thickness,
+    )
+
+
+def add_arrows(
+    scene: viser.SceneApi,
+    name: str,
+    size: float,
+    wxyzs: np.ndarray,
+    positions: np.ndarray,
+    colors: np.ndarray | tuple[int, int, int],
+    *,
+    scales: np.ndarray | None = None,
+    opacities: np.ndarray | None = None,
+) -> viser.BatchedMeshHandle:
+    """Flat arrowheads of length ``size``, one batch ``name`` (particle clouds, twin ghosts):
+    two-sided and unlit by shadows so they read the same from any camera."""
+    return scene.add_batched_meshes_simple(
+        name,
+        ARROW_VERTICES * size,
+        ARROW_FACES,
+        batched_wxyzs=wxyzs,
+        batched_positions=positions,
+        batched_scales=scales,
+        batched_colors=colors,
+        batched_opacities=opacities,
+        lod="off",
+        side="double",
+        flat_shading=True,
+        cast_shadow=False,
+        receive_shadow=False,
     )
 
 

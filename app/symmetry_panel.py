@@ -29,11 +29,11 @@ import viser
 import viser.uplot as uplot
 
 from mepfrnn.filters.base import Color
-from mepfrnn.lab.geometry import ARROW_FACES, ARROW_VERTICES, yaw_wxyz
+from mepfrnn.lab.geometry import yaw_wxyz
 from mepfrnn.lab.history import FilterTrack, Trajectory
 from mepfrnn.lab.panels import Panel, register_panel
 from mepfrnn.lab.plots import _Chart, css
-from mepfrnn.lab.scene import WALL_HEIGHT, Style, shaded
+from mepfrnn.lab.scene import WALL_HEIGHT, Style, add_arrows, shaded
 from mepfrnn.lab.session import FilterFrame, Frame
 from mepfrnn.lab.throttle import Throttle
 from mepfrnn.modes import DEFAULT_MAX_MODES, Modes, find_modes, mode_ambiguity, thin
@@ -379,18 +379,8 @@ class SymmetryPanel(Panel):
             self._ghosts.batched_colors = colors
             return
         self._remove_ghosts()
-        self._ghosts = self.ctx.scene.add_batched_meshes_simple(
-            self.node("twins"),
-            ARROW_VERTICES * (style.marker * 1.15),
-            ARROW_FACES,
-            batched_wxyzs=wxyzs,
-            batched_positions=positions,
-            batched_colors=colors,
-            lod="off",
-            side="double",
-            flat_shading=True,
-            cast_shadow=False,
-            receive_shadow=False,
+        self._ghosts = add_arrows(
+            self.ctx.scene, self.node("twins"), style.marker * 1.15, wxyzs, positions, colors
         )
 
     def _trajectory_twins(self, world: World) -> TrajectoryTwins:
