@@ -1,0 +1,72 @@
+"""A trained mePFRNN-S with its sensor sigma set by hand: MSE_c and mean ESS on validation runs.
+
+mePFRNN-S learns the sigma of its Gaussian range likelihood, and on world18 and world27 it
+learned a wide one (1.47, 1.35) that leaves the weights equal (ESS 1.00 K at mid-trajectory,
+issue 11's goal asks < 0.7 K). This asks, without retraining, what a narrower sigma does to the
+same network: each sigma's validation MSE_c, its paired difference from the learned sigma's
+(the same runs and seeds, ``mepfrnn.evaluate.paired_difference``) and the mean ESS / K after
+step T/2. A diagnostic for choosing how to train the variant, not a result table.
+Usage:
+    .venv/bin/python scripts/sensor_sigma_probe.py --world world18 --sigma 0.1 --sigma 0.05
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import torch
+
+from mepfrnn.checkpoint import load_filter
+from mepfrnn.data import DATA_DIR, load_or_simulate
+from mepfrnn.errors import MepfrnnError
+from mepfrnn.evaluate import filter_errors, mid_trajectory_ess, paired_difference
+from mepfrnn.models.mepfrnn import MePFRNNS
+from mepfrnn.results import ResultsConfig
+
+
+def probe(checkpoint: Path, sigmas: list[float], size: int, data_dir: Path) -> None:
+    """Print one line per sigma: the learned one first, then each of ``sigmas``."""
+    defaults = ResultsConfig()
+    filt = load_filter(checkpoint)
+    model = filt.model
+    if not isinstance(model, MePFRNNS):
+        raise MepfrnnError(f"{checkpoint} is a {model.kind} checkpoint, not mepfrnn-s")
+    runs = load_or_simulate(filt.world, "val", size, filt.sim, data_dir)
+    learned = float(model.sigma.detach())
+    baseline = None
+    for sigma in [learned, *sigmas]:
+        with torch.no_grad():
+            model.log_sigma.fill_(math.log(sigma))
+        mse = filter_errors(filt, runs, batch_size=defaults.batch_size, seed=defaults.seed)[0]
+        ess = mid_trajectory_ess(filt, runs, batch_size=defaults.batch_size, seed=defaults.seed)
+        line = f"sigma {sigma:.3f}: MSE_c {float(mse.mean()):.3f}, ESS/K after T/2 {ess:.3f}"
+        if baseline is None:
+            baseline, line = mse, line + " (learned)"
+        else:
+            diff = paired_difference("probe", mse, "learned", baseline)
+            line += f", minus learned {diff.mean_difference:+.3f} +- {diff.standard_error:.3f}"
+        print(line, flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--world", required=True)
+    parser.add_argument("--checkpoints", type=Path, default=Path("checkpoints/equal-budget"))
+    parser.add_argument("--sigma", type=float, action="append", default=[])
+    parser.add_argument("--size", type=int, default=1000, help="validation runs")
+    parser.add_argument("--data-dir", type=Path, default=DATA_DIR)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    try:
+        if any(s <= 0 for s in args.sigma):
+            raise MepfrnnError("every --sigma must be positive")
+        probe(args.checkpoints / args.world / "mepfrnn-s", args.sigma, args.size, args.data_dir)
+    except MepfrnnError as error:
+        sys.exit(f"error: {error}")
+
+
+if __name__ == "__main__":
+    main()
