@@ -253,6 +253,22 @@ def test_mepfrnn_s_carries_no_world_in_its_parameters_or_checkpoint() -> None:
     assert other.beacons.shape[0] == len(get_world("world27").beacons)
 
 
+def test_mepfrnn_s_holds_sigma_when_told_and_a_learned_one_loads_into_it() -> None:
+    data = simulate(get_world("world10"), 4, SIM, seed=5)
+    held = make("mepfrnn-s", get_world("world10"), sensor_sigma=0.1, learn_sensor_sigma=False)
+    assert "log_sigma" not in dict(held.named_parameters())
+    assert count_parameters(held) == 28_767  # sigma is no parameter
+    optimizer = torch.optim.Adam(held.parameters(), lr=0.1)
+    out = held(data.motions, data.measurements)
+    LOSSES["wmse"](out.estimates, data.states).backward()
+    optimizer.step()
+    assert held.sigma.item() == pytest.approx(0.1)  # untouched by training
+    learned = make("mepfrnn-s", get_world("world10"))
+    assert learned.sigma.item() == pytest.approx(0.3)
+    held.load_state_dict(learned.state_dict())  # strict: the same keys
+    assert held.sigma.item() == pytest.approx(0.3)  # a checkpoint's sigma wins
+
+
 def _seeded(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 

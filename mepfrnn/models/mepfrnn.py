@@ -124,13 +124,20 @@ class MePFRNNW(MePFRNN):
 
 
 class MePFRNNSConfig(MePFRNNConfig):
-    """``mepfrnn-s`` sizes: mePFRNN's, plus where the sensor model's sigma starts."""
+    """``mepfrnn-s`` sizes: mePFRNN's, plus the sensor model's sigma and whether it is learned."""
 
     sensor_sigma: float = Field(
         0.3,
         gt=0.0,
         le=10.0,
-        description="initial sigma of the Gaussian range likelihood (learned; the PF's 0.3)",
+        description="sigma of the Gaussian range likelihood: where it starts if learned, "
+        "its value if held (the PF's is 0.3)",
+    )
+    learn_sensor_sigma: bool = Field(
+        True,
+        description="learn sigma (a parameter) or hold it at sensor_sigma (a saved buffer): "
+        "a learned one drifted wide on world18 and world27, leaving the weights equal "
+        "(docs/results.md, 'mePFRNN-S's learned sigma, probed')",
     )
 
 
@@ -144,12 +151,12 @@ class MePFRNNS(MePFRNN):
     model itself. Each particle's decoded pose predicts the measurement h(x) (sorted distances
     to the k nearest beacons, the simulator's own function, mepfrnn.geometry.nearest_beacons),
     and its log-weight grows by the Gaussian log-likelihood of the actual measurement,
-    ``-|y - h(x_k)|^2 / (2 sigma^2)`` with a learned sigma.
+    ``-|y - h(x_k)|^2 / (2 sigma^2)``, with sigma learned or held (``learn_sensor_sigma``).
 
     The beacons are the world's, held as a buffer that is not saved: like the head's world
     size, they come from the world the model is built for, so the parameters (mePFRNN's minus
-    its weight MLP, plus sigma: 28 768 at the paper's sizes) and the checkpoint do not depend on
-    the world. The learned map of PFRNN is not needed: the beacon positions are known, exactly
+    its weight MLP, plus sigma if learned: 28 768 at the paper's sizes) and the checkpoint do
+    not depend on the world. The learned map of PFRNN is not needed: the beacon positions are known, exactly
     as the PF knows them. The gradient reaches the pose head through h(x), so the head learns
     to decode poses that explain the measurements. The fused step has the same increment in its
     "sensor" form (mepfrnn.models.fused.cell_step), tested against this plain one.
@@ -166,7 +173,11 @@ class MePFRNNS(MePFRNN):
         del self.weight_mlp  # the sensor model replaces it
         beacons = torch.from_numpy(world.beacon_array).float()
         self.register_buffer("beacons", beacons, persistent=False)
-        self.log_sigma = nn.Parameter(torch.tensor(math.log(config.sensor_sigma)))
+        log_sigma = torch.tensor(math.log(config.sensor_sigma))
+        if config.learn_sensor_sigma:
+            self.log_sigma = nn.Parameter(log_sigma)
+        else:  # the same state-dict key either way
+            self.register_buffer("log_sigma", log_sigma)
 
     @property
     def sigma(self) -> torch.Tensor:
