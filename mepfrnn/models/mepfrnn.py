@@ -156,10 +156,10 @@ class MePFRNNS(MePFRNN):
     The beacons are the world's, held as a buffer that is not saved: like the head's world
     size, they come from the world the model is built for, so the parameters (mePFRNN's minus
     its weight MLP, plus sigma if learned: 28 768 at the paper's sizes) and the checkpoint do
-    not depend on the world. The learned map of PFRNN is not needed: the beacon positions are known, exactly
-    as the PF knows them. The gradient reaches the pose head through h(x), so the head learns
-    to decode poses that explain the measurements. The fused step has the same increment in its
-    "sensor" form (mepfrnn.models.fused.cell_step), tested against this plain one.
+    not depend on the world. The learned map of PFRNN is not needed: the beacon positions are
+    known, exactly as the PF knows them. The gradient reaches the pose head through h(x), so the
+    head learns to decode poses that explain the measurements. The fused step has the same
+    increment in its "sensor" form (mepfrnn.models.fused.cell_step), tested against this plain one.
     """
 
     kind: ClassVar[str] = "mepfrnn-s"
