@@ -3,9 +3,10 @@
 mePFRNN-S learns the sigma of its Gaussian range likelihood, and on world18 and world27 it
 learned a wide one (1.47, 1.35) that leaves the weights equal (ESS 1.00 K at mid-trajectory,
 issue 11's goal asks < 0.7 K). This asks, without retraining, what a narrower sigma does to the
-same network: each sigma's validation MSE_c, its paired difference from the learned sigma's
-(the same runs and seeds, ``mepfrnn.evaluate.paired_difference``) and the mean ESS / K after
-step T/2. A diagnostic for choosing how to train the variant, not a result table.
+same network: each sigma's validation MSE_c, its paired difference from the checkpoint's own
+sigma's (the same runs and seeds, ``mepfrnn.evaluate.paired_difference``) and the mean ESS / K
+after step T/2. The checkpoint's sigma comes first (learned, or held with
+``learn_sensor_sigma: false``). A diagnostic for choosing how to train the variant.
 Usage:
     .venv/bin/python scripts/sensor_sigma_probe.py --world world18 --sigma 0.1 --sigma 0.05
 """
@@ -28,26 +29,27 @@ from mepfrnn.results import ResultsConfig
 
 
 def probe(checkpoint: Path, sigmas: list[float], size: int, data_dir: Path) -> None:
-    """Print one line per sigma: the learned one first, then each of ``sigmas``."""
+    """Print one line per sigma: the checkpoint's first, then each of ``sigmas``."""
     defaults = ResultsConfig()
     filt = load_filter(checkpoint)
     model = filt.model
     if not isinstance(model, MePFRNNS):
         raise MepfrnnError(f"{checkpoint} is a {model.kind} checkpoint, not mepfrnn-s")
     runs = load_or_simulate(filt.world, "val", size, filt.sim, data_dir)
-    learned = float(model.sigma.detach())
+    own = float(model.sigma.detach())
     baseline = None
-    for sigma in [learned, *sigmas]:
+    for sigma in [own, *sigmas]:
         with torch.no_grad():
             model.log_sigma.fill_(math.log(sigma))
         mse = filter_errors(filt, runs, batch_size=defaults.batch_size, seed=defaults.seed)[0]
         ess = mid_trajectory_ess(filt, runs, batch_size=defaults.batch_size, seed=defaults.seed)
         line = f"sigma {sigma:.3f}: MSE_c {float(mse.mean()):.3f}, ESS/K after T/2 {ess:.3f}"
         if baseline is None:
-            baseline, line = mse, line + " (learned)"
+            baseline, line = mse, line + " (the checkpoint's)"
         else:
-            diff = paired_difference("probe", mse, "learned", baseline)
-            line += f", minus learned {diff.mean_difference:+.3f} +- {diff.standard_error:.3f}"
+            diff = paired_difference("probe", mse, "checkpoint", baseline)
+            line += f", minus the checkpoint's {diff.mean_difference:+.3f}"
+            line += f" +- {diff.standard_error:.3f}"
         print(line, flush=True)
 
 
