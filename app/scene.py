@@ -316,7 +316,7 @@ def add_arrows(
     opacities: np.ndarray | None = None,
 ) -> viser.BatchedMeshHandle:
     """Flat arrowheads of length ``size``, one batch ``name`` (particle clouds, twin ghosts):
-    two-sided and unlit by shadows so they read the same from any camera."""
+    two-sided, flat-shaded and out of the shadow pass, so they read the same from any camera."""
     return scene.add_batched_meshes_simple(
         name,
         ARROW_VERTICES * size,
