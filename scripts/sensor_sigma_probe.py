@@ -41,6 +41,7 @@ def probe(checkpoint: Path, sigmas: list[float], size: int, data_dir: Path) -> N
     for sigma in [own, *sigmas]:
         with torch.no_grad():
             model.log_sigma.fill_(math.log(sigma))
+        sigma = float(model.sigma.detach())  # as the model uses it: kept in SENSOR_SIGMA_RANGE
         mse = filter_errors(filt, runs, batch_size=defaults.batch_size, seed=defaults.seed)[0]
         ess = mid_trajectory_ess(filt, runs, batch_size=defaults.batch_size, seed=defaults.seed)
         line = f"sigma {sigma:.3f}: MSE_c {float(mse.mean()):.3f}, ESS/K after T/2 {ess:.3f}"
