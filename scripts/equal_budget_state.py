@@ -50,8 +50,9 @@ def cell(run: dict, root: Path) -> str:
     return f"{done}{total:.1f}{split}, {best:.2f}, {rows[-1]['epoch']} ep"
 
 
-def main() -> None:
-    recipe_path = Path(sys.argv[1] if len(sys.argv) > 1 else "recipes/equal-budget.json")
+def main(argv: list[str] | None = None) -> None:
+    args = sys.argv[1:] if argv is None else argv
+    recipe_path = Path(args[0] if args else "recipes/equal-budget.json")
     root = recipe_path.resolve().parent.parent
     runs = json.loads(recipe_path.read_text())["runs"]
     worlds = list(dict.fromkeys(run["world"] for run in runs))

@@ -16,6 +16,8 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -23,53 +25,79 @@ import torch
 from mepfrnn.checkpoint import load_filter
 from mepfrnn.data import DATA_DIR, load_or_simulate
 from mepfrnn.errors import MepfrnnError
-from mepfrnn.evaluate import filter_errors, mid_trajectory_ess, paired_difference
+from mepfrnn.evaluate import PairedDifference, filter_errors, mid_trajectory_ess, paired_difference
 from mepfrnn.models.mepfrnn import MePFRNNS
 from mepfrnn.results import ResultsConfig
 
 
-def probe(checkpoint: Path, sigmas: list[float], size: int, data_dir: Path) -> None:
-    """Print one line per sigma: the checkpoint's first, then each of ``sigmas``."""
+@dataclass(frozen=True)
+class SigmaProbe:
+    """One sigma's validation figures; ``versus_own`` is None for the checkpoint's own sigma."""
+
+    sigma: float
+    mse_c: float
+    ess_share: float
+    versus_own: PairedDifference | None
+
+    def line(self) -> str:
+        text = (
+            f"sigma {self.sigma:.3f}: MSE_c {self.mse_c:.3f}, ESS/K after T/2 {self.ess_share:.3f}"
+        )
+        if self.versus_own is None:
+            return text + " (the checkpoint's)"
+        diff = self.versus_own
+        return (
+            text
+            + f", minus the checkpoint's {diff.mean_difference:+.3f} +- {diff.standard_error:.3f}"
+        )
+
+
+def probe(checkpoint: Path, sigmas: list[float], size: int, data_dir: Path) -> Iterator[SigmaProbe]:
+    """The checkpoint's own sigma first, then each of ``sigmas``, on ``size`` validation runs
+    (yielded as each is done: a sigma takes minutes on 1 000 runs)."""
     defaults = ResultsConfig()
     filt = load_filter(checkpoint)
     model = filt.model
     if not isinstance(model, MePFRNNS):
         raise MepfrnnError(f"{checkpoint} is a {model.kind} checkpoint, not mepfrnn-s")
     runs = load_or_simulate(filt.world, "val", size, filt.sim, data_dir)
-    own = float(model.sigma.detach())
-    baseline = None
-    for sigma in [own, *sigmas]:
+    own_errors = None
+    for sigma in [float(model.sigma.detach()), *sigmas]:
         with torch.no_grad():
             model.log_sigma.fill_(math.log(sigma))
         sigma = float(model.sigma.detach())  # as the model uses it: kept in SENSOR_SIGMA_RANGE
         mse = filter_errors(filt, runs, batch_size=defaults.batch_size, seed=defaults.seed)[0]
         ess = mid_trajectory_ess(filt, runs, batch_size=defaults.batch_size, seed=defaults.seed)
-        line = f"sigma {sigma:.3f}: MSE_c {float(mse.mean()):.3f}, ESS/K after T/2 {ess:.3f}"
-        if baseline is None:
-            baseline, line = mse, line + " (the checkpoint's)"
+        versus = None
+        if own_errors is None:
+            own_errors = mse
         else:
-            diff = paired_difference("probe", mse, "checkpoint", baseline)
-            line += f", minus the checkpoint's {diff.mean_difference:+.3f}"
-            line += f" +- {diff.standard_error:.3f}"
-        print(line, flush=True)
+            versus = paired_difference("probe", mse, "checkpoint", own_errors)
+        yield SigmaProbe(sigma, float(mse.mean()), ess, versus)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--world", required=True)
     parser.add_argument("--checkpoints", type=Path, default=Path("checkpoints/equal-budget"))
     parser.add_argument("--sigma", type=float, action="append", default=[])
     parser.add_argument("--size", type=int, default=1000, help="validation runs")
     parser.add_argument("--data-dir", type=Path, default=DATA_DIR)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
         if any(s <= 0 for s in args.sigma):
             raise MepfrnnError("every --sigma must be positive")
-        probe(args.checkpoints / args.world / "mepfrnn-s", args.sigma, args.size, args.data_dir)
+        if args.size < 2:
+            raise MepfrnnError(f"--size must be at least 2, got {args.size}")
+        checkpoint = args.checkpoints / args.world / "mepfrnn-s"
+        for row in probe(checkpoint, args.sigma, args.size, args.data_dir):
+            print(row.line(), flush=True)
     except MepfrnnError as error:
-        sys.exit(f"error: {error}")
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
