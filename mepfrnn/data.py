@@ -149,3 +149,23 @@ def load_or_simulate(
     except OSError as error:
         raise MepfrnnError(f"cannot write the data cache {path}: {error.strerror}") from None
     return trajectories
+
+
+def load_split_prefix(
+    world: World,
+    split: str,
+    size: int,
+    config: SimConfig | None = None,
+    data_dir: Path = DATA_DIR,
+) -> Trajectories:
+    """The first ``size`` trajectories of the split at the paper's size (:class:`SplitSizes`).
+
+    A split of N trajectories is not the start of a split of 10 000: the simulator draws the
+    whole batch's noise at once. So ``load_or_simulate(world, "test", 1000)`` is not Table 2's
+    trajectories, which are the first 1 000 of Table 1's 10 000; this is (and, for ``size`` at
+    most the paper's, the same runs whatever the size asked for). Larger sizes are simulated
+    as asked."""
+    full = getattr(SplitSizes(), split, None)
+    if full is None or size > full:
+        return load_or_simulate(world, split, size, config, data_dir)
+    return load_or_simulate(world, split, full, config, data_dir).subset(slice(0, size))

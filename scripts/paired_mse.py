@@ -1,7 +1,9 @@
 """Two filters' MSE_c on the same test trajectories, and whether they differ beyond test noise.
 
-Runs both filters as ``mepfrnn evaluate --all`` does (the first N trajectories of the test
-split, the evaluator's batch size and seeds, so each mean is its Table 1 figure) and prints
+Runs both filters as ``mepfrnn evaluate --all`` does (the first N of Table 1's 10 000 test
+trajectories, the evaluator's batch size and seeds, so each mean is its Table 1 figure, and
+with ``--test-size 1000`` its figure on Table 2's trajectories, those of the ratio to PF
+(10 000)) and prints
 the mean difference with its paired standard error (``mepfrnn.evaluate.PairedDifference``).
 Issue 11's goal "mePFRNN-W at least as good as mePFRNN" is read with it in docs/results.md.
 Usage:
@@ -17,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from mepfrnn.data import DATA_DIR, load_or_simulate
+from mepfrnn.data import DATA_DIR, load_split_prefix
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.evaluate import PairedDifference, filter_errors, paired_difference
 from mepfrnn.results import ResultsConfig
@@ -33,7 +35,7 @@ def compare(
     defaults = ResultsConfig()
     world, sim = get_world(world_name), SimConfig()
     filters = [build_filter(spec, world, sim) for spec in (first, second)]  # both fail early
-    trajectories = load_or_simulate(world, "test", test_size, sim, data_dir)
+    trajectories = load_split_prefix(world, "test", test_size, sim, data_dir)
     errors = [
         filter_errors(f, trajectories, batch_size=defaults.batch_size, seed=defaults.seed)[0]
         for f in filters
@@ -50,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         "--test-size",
         type=int,
         default=ResultsConfig().test_size,
-        help="first N test trajectories (Table 1's 10000)",
+        help="the first N of Table 1's 10000 test trajectories (1000: Table 2's)",
     )
     parser.add_argument("--data-dir", type=Path, default=DATA_DIR, help=f"data ({DATA_DIR}/)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1)")

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from mepfrnn.checkpoint import load_filter
-from mepfrnn.data import DATA_DIR, load_or_simulate
+from mepfrnn.data import DATA_DIR, load_split_prefix
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.evaluate import PairedDifference, filter_errors, mid_trajectory_ess, paired_difference
 from mepfrnn.models.mepfrnn import MePFRNNS
@@ -60,7 +60,7 @@ def probe(checkpoint: Path, sigmas: list[float], size: int, data_dir: Path) -> I
     model = filt.model
     if not isinstance(model, MePFRNNS):
         raise MepfrnnError(f"{checkpoint} is a {model.kind} checkpoint, not mepfrnn-s")
-    runs = load_or_simulate(filt.world, "val", size, filt.sim, data_dir)
+    runs = load_split_prefix(filt.world, "val", size, filt.sim, data_dir)
     own_errors = None
     for sigma in [float(model.sigma.detach()), *sigmas]:
         with torch.no_grad():
@@ -81,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--world", required=True)
     parser.add_argument("--checkpoints", type=Path, default=Path("checkpoints/equal-budget"))
     parser.add_argument("--sigma", type=float, action="append", default=[])
-    parser.add_argument("--size", type=int, default=1000, help="validation runs")
+    parser.add_argument(
+        "--size", type=int, default=1000, help="the first N of the 1000 validation runs"
+    )
     parser.add_argument("--data-dir", type=Path, default=DATA_DIR)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)

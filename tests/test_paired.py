@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from mepfrnn.data import load_or_simulate
+from mepfrnn.data import load_split_prefix
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.evaluate import evaluate_filter, paired_difference
 from mepfrnn.results import ResultsConfig
@@ -56,12 +56,13 @@ def test_unpaired_or_too_few_trajectories_are_refused() -> None:
 def test_the_script_reproduces_the_evaluators_means(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Its means are those evaluate_filter gives with the evaluator's settings (Table 1's)."""
+    """Its means are those evaluate_filter gives with the evaluator's settings on the first 40
+    of Table 1's 10 000 trajectories."""
     torch.set_num_threads(1)
     script = _script()
     result = script.compare("world10", "pf:50", "pf:500", 40, tmp_path)
     world, sim, defaults = get_world("world10"), SimConfig(), ResultsConfig()
-    trajectories = load_or_simulate(world, "test", 40, sim, tmp_path)
+    trajectories = load_split_prefix(world, "test", 40, sim, tmp_path)
     for spec, mean in (("pf:50", result.first_mse_c), ("pf:500", result.second_mse_c)):
         row = evaluate_filter(
             build_filter(spec, world, sim),

@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from mepfrnn.data import load_or_simulate, load_trajectories, save_trajectories, split_path
+from mepfrnn.data import (
+    load_or_simulate,
+    load_split_prefix,
+    load_trajectories,
+    save_trajectories,
+    split_path,
+)
 from mepfrnn.errors import MepfrnnError
 from mepfrnn.geometry import wrap_angle
 from mepfrnn.simulate import Trajectories, simulate
@@ -194,6 +200,25 @@ def test_data_round_trip_and_cache(tmp_path: Path, shipped_worlds: dict[str, Wor
     assert not torch.equal(fresh.measurements, first.measurements)
     save_trajectories(tmp_path / "x.npz", first, world, config, seed=5)
     assert load_trajectories(tmp_path / "x.npz")[3] == 5
+
+
+def test_a_split_prefix_is_the_start_of_the_papers_split(
+    tmp_path: Path, shipped_worlds: dict[str, World]
+) -> None:
+    """Table 2's runs are the first 1 000 of Table 1's 10 000; a split simulated at 1 000 is not
+    (the simulator draws a batch's noise at once), which is why load_split_prefix exists."""
+    world, config = shipped_worlds["world10"], SimConfig(steps=6)
+    full = load_or_simulate(world, "val", 1000, config, data_dir=tmp_path)
+    first = load_split_prefix(world, "val", 40, config, data_dir=tmp_path)
+    assert torch.equal(first.states, full.states[:40])
+    assert torch.equal(first.measurements, full.measurements[:40])
+    alone = load_or_simulate(world, "val", 40, config, data_dir=tmp_path)
+    assert not torch.equal(alone.states, first.states)
+    # Beyond the paper's size (or for an unknown split) it is the split as asked.
+    larger = load_split_prefix(world, "val", 1200, config, data_dir=tmp_path)
+    assert len(larger) == 1200
+    with pytest.raises(MepfrnnError, match="unknown split"):
+        load_split_prefix(world, "nosuch", 4, config, data_dir=tmp_path)
 
 
 def test_corrupt_data_file_is_a_clear_error(tmp_path: Path) -> None:
