@@ -174,7 +174,10 @@ def test_a_refused_speed_keeps_and_shows_the_last_good_one(browser: Browser) -> 
     type_into(browser, controls.speed, [0.0])
     assert wait_for(lambda: not controls.settler.pending, timeout=SETTLE_S + 3)
     assert wait_for(lambda: "speed" in last_notice(tab), timeout=2)
-    assert tab.player.speed == 12.0 and controls.speed.value == 12.0
+    # The refusal is notified inside the callback, which shows the good value again (sync)
+    # before it lets the session's lock go: read the widget after that, not in between.
+    with tab.session.lock:
+        assert tab.player.speed == 12.0 and controls.speed.value == 12.0
 
 
 def test_training_numbers_are_refused_as_typed(lab: Lab, browser: Browser) -> None:
