@@ -3,12 +3,14 @@ a clone): all 24 are there, each loads through
 the Filter interface, runs 100 steps on its world, and reproduces its manifest's validation MSE_c.
 
 Validation in training (``mepfrnn.train.validate``) seeds the model's sampling with the
-training seed and runs the whole validation split in batches of ``val_batch_size``. Here only the
-first :data:`VAL_TRAJECTORIES` validation trajectories are filtered (same seed, one batch), so
-the sampling noise and the subset differ: the recorded mean must lie within
-``3 * std / sqrt(n)`` of ours (std over our trajectories) plus 1 % for numerical differences
-between machines. (On the whole split with the same seed the reproduction is exact, but that
-costs 2.5x the time.) HeavyGRU is stored in float16 and was validated in float32 during
+training seed and runs the whole validation split in batches of ``val_batch_size``. Here the
+whole split is filtered too, through the Filter interface in one batch with the same seed, so
+only the sampling noise differs: the recorded mean must lie within ``3 * std / sqrt(n)`` of
+ours (std over our trajectories) plus 1 % for numerical differences between machines. A
+subset would be cheaper but is not a fair yardstick: the errors are heavy-tailed (a few runs
+locked onto a look-alike place), so a subset's mean can lie far from the split's by more than
+its own spread says (world10's mePFRNN-S at 120 CPU-minutes: 0.88 on the first 200, 1.21 on
+all 1 000, 1.23 recorded). HeavyGRU is stored in float16 and was validated in float32 during
 training, so this also checks that half precision evaluates the same within noise.
 """
 
@@ -32,7 +34,6 @@ CHECKPOINTS = shipped("checkpoints")
 DATA_DIR = REPO / "data"
 WORLDS = ("world10", "world18", "world27", "labyrinth")
 MODELS = ("mepfrnn", "mepfrnn-w", "mepfrnn-s", "pfrnn", "heavygru", "ensemblegru")
-VAL_TRAJECTORIES = 200
 SLACK = 0.01  # relative, for BLAS / platform differences
 STEPS = 100
 # Only the shipped layout checkpoints/<world>/<model>/: the lab's own training jobs write
@@ -69,7 +70,7 @@ def test_checkpoint_runs_and_reproduces_its_validation_mse(info: CheckpointInfo)
     assert filt.num_parameters == manifest.num_parameters
 
     val = load_or_simulate(world, "val", manifest.data.val, manifest.sim, data_dir=DATA_DIR)
-    batch = val.subset(slice(0, min(VAL_TRAJECTORIES, len(val))))
+    batch = val
     assert batch.motions.shape[1] >= STEPS
 
     # 100 streaming steps through the Filter interface on a few trajectories.
