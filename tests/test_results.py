@@ -293,9 +293,9 @@ def test_checkpoint_table_shows_cpu_minutes_of_the_budget_and_machines(tmp_path:
     (run / "metrics.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
     summary = summarize_checkpoint(run)
     assert summary.cpu_minutes == pytest.approx(57.6)
-    assert summary.cpu_budget_minutes == budget == 60 and summary.threads == threads == 1
+    assert summary.cpu_budget_minutes == budget > 57.6 and summary.threads == threads == 1
     assert summary.machines == ["not recorded", "CPU A, 2 cores", "CPU B, 2 cores"]
-    assert training_time(summary) == "57.6 of 60 CPU-min, 1 thread, 3 machines"
+    assert training_time(summary) == f"57.6 of {budget:g} CPU-min, 1 thread, 3 machines"
 
 
 def test_a_checkpoint_says_which_recipe_it_was_trained_with() -> None:

@@ -17,6 +17,8 @@ training, so this also checks that half precision evaluates the same within nois
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -46,8 +48,13 @@ FOUND = [
 
 
 @pytest.fixture(autouse=True)
-def one_thread() -> None:
-    torch.set_num_threads(1)
+def two_threads() -> Iterator[None]:
+    """The whole validation split is the suite's largest evaluation: give it both cores of the
+    CI machine (results agree with one thread within the tolerance's 1 %)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    yield
+    torch.set_num_threads(before)
 
 
 def test_every_model_is_shipped_for_every_world() -> None:
