@@ -663,6 +663,39 @@ def test_two_queues_on_one_recipe_skip_the_run_the_other_trains(
         assert "being written by another training run" in capsys.readouterr().err
 
 
+def test_a_queue_resumes_a_run_another_queue_began_after_it_read_the_recipe(
+    tmp_path: Path, tiny_kinds, capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two queues on one recipe: a run that the other queue began (and stopped) after this one
+    read the recipe is resumed when this queue reaches it, not trained again over that work
+    (seen 2026-12-25: a queue started at 06:03 overwrote, at 07:49, a run begun at 06:21)."""
+    import mepfrnn.commands.train as command
+
+    world = world_file(tmp_path)
+    root = tmp_path / "ck"
+    runs = [{"model": "tiny", "epochs": 1}, {"model": "tinymap", "epochs": 2}]
+    recipe = write_recipe(tmp_path / "r.json", world, tmp_path / "data", runs)
+    other = write_recipe(
+        tmp_path / "other.json", world, tmp_path / "data", [{"model": "tinymap", "epochs": 1}]
+    )
+    begun = root / "tiny6" / "tinymap"
+    first_epoch: list[dict] = []
+    real_run_job = command.run_job
+
+    def run_job(job, *args, **kwargs):
+        if job.kind == "tiny":  # meanwhile the other queue trains run 2 for one epoch, stops
+            assert main(["train", "--recipe", str(other), "--out", str(root), "--quiet"]) == 0
+            first_epoch.extend(metrics(begun))
+        return real_run_job(job, *args, **kwargs)
+
+    monkeypatch.setattr(command, "run_job", run_job)
+    assert main(["train", "--recipe", str(recipe), "--out", str(root), "--resume", "--quiet"]) == 0
+    assert f"resuming tinymap on tiny6 into {begun}" in capsys.readouterr().out
+    lines = metrics(begun)
+    assert len(first_epoch) == 1 and [line["epoch"] for line in lines] == [1, 2]
+    assert lines[0] == first_epoch[0]  # the other queue's epoch, kept
+
+
 def test_a_run_cut_by_minutes_short_of_its_cpu_budget_says_paused(
     tmp_path: Path, tiny_kinds, capsys
 ) -> None:

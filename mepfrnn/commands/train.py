@@ -347,7 +347,7 @@ def run_job(job: Job, stop: threading.Event, quiet: bool, force: bool) -> TrainR
             progress=None if quiet else bars,
             on_epoch=None if quiet else lambda line: print_epoch(line, job.config.epochs),
             stop=stop,
-            overwrite=force or not job.resume,
+            overwrite=force,
         )
     finally:
         bars.close()
@@ -382,9 +382,19 @@ def _logged_complete(job: Job) -> bool:
     return job.config.budget_minutes is not None and spent >= job.config.budget_minutes * 60.0
 
 
+def resumable_now(job: Job, args: argparse.Namespace) -> Job:
+    """A recipe job under ``--resume`` resumes if its folder holds ``last.pt`` when the job
+    starts, not when the recipe was read: a second queue on the same recipe may have begun
+    (and stopped) that run since, and training it from scratch would overwrite that work."""
+    if args.recipe and args.resume:
+        return job.model_copy(update={"resume": (job.out / LAST_NAME).is_file()})
+    return job
+
+
 def run_jobs(jobs: list[Job], args: argparse.Namespace) -> int:
     with stop_on_signals() as stop:
         for job in jobs:
+            job = resumable_now(job, args)
             if args.recipe and args.resume and is_complete(job):
                 print(f"{job.out}: already complete, skipped", flush=True)
                 continue
@@ -428,7 +438,7 @@ def run_jobs_on_ray(jobs: list[Job], args: argparse.Namespace) -> int:
 
     require_ray()  # a missing extra is one line before anything else happens
     runs = []
-    for job in jobs:
+    for job in (resumable_now(job, args) for job in jobs):
         if args.resume and is_complete(job):
             print(f"{job.out}: already complete, skipped", flush=True)
             continue
