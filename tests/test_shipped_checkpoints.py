@@ -50,7 +50,7 @@ FOUND = [
 @pytest.fixture(autouse=True)
 def two_threads() -> Iterator[None]:
     """The whole validation split is the suite's largest evaluation: give it both cores of the
-    CI machine (results agree with one thread within the tolerance's 1 %)."""
+    CI machine, then restore the thread count for the tests after it."""
     before = torch.get_num_threads()
     torch.set_num_threads(min(2, os.cpu_count() or 1))
     yield
