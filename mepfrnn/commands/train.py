@@ -276,13 +276,13 @@ def recipe_jobs(args: argparse.Namespace, overrides: dict[str, Any]) -> list[Job
         if out in seen:
             raise MepfrnnError(f"{source}: output directory {out} is used twice")
         seen.add(out)
-        resume = args.resume and (out / LAST_NAME).is_file()
         if has_run(out) and not (args.force or args.resume):
             raise MepfrnnError(
                 f"{source}: {out} already holds a training run; use --resume to continue the "
                 "recipe or --force to retrain everything"
             )
-        jobs.append(Job(world=world, kind=entry.model, config=config, out=out, resume=resume))
+        # whether it resumes is decided when a queue reaches it (resumable_now)
+        jobs.append(Job(world=world, kind=entry.model, config=config, out=out))
     return jobs
 
 
